@@ -1,0 +1,306 @@
+"""Mixture-of-Experts layer with experts shared across gates (paper eq. 5, Fig. 1, §4.3).
+
+``y = sum_k g_k(x) e_k(x)``: one :class:`~torchrl_options.modules.experts.ExpertBank` serves
+``num_gates`` gates; a per-sample ``gate_index`` (the option, or the component in the modular
+option critic) picks which gate routes that sample. Sparse gates dispatch only the selected
+experts, so the cost of a forward/backward follows ``k``, not the number of experts.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Literal
+
+import torch
+from torch import nn
+
+from torchrl_options.modules.experts import ExpertBank
+from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, ProductKeyTopKGate, SoftmaxGate
+
+__all__ = ["MixtureOfExperts", "moe_balancing_loss", "moe_expert_usage"]
+
+logger = logging.getLogger(__name__)
+
+GateKind = Literal["softmax", "topk", "product_key"]
+
+
+def _is_functorch_batched(tensor: torch.Tensor) -> bool:
+    # Inside torch.vmap (TorchRL's vmapped critic ensembles) the inputs are BatchedTensors;
+    # storing them on the module would leak them out of the transform.
+    return torch._C._functorch.is_batchedtensor(tensor)
+
+
+class MixtureOfExperts(nn.Module):
+    """Sparse Mixture of Experts with one shared expert bank and ``num_gates`` gates.
+
+    Implements eq. 5 of *Sharing Skills in Continual Learning*, ``y = sum_k g_k(x) e_k(x)``,
+    with two-layer MLP experts (§4.3) and a gate per option (Fig. 1): the expert parameters are
+    one set whatever the number of gates, each gate has its own parameters.
+
+    Args:
+        in_features: expert input width.
+        out_features: output width.
+        num_experts: number of experts ``K >= 1``.
+        k: experts used per sample, ``1 <= k <= K``; ``None`` selects the dense softmax gate.
+
+    Keyword Args:
+        hidden_features: hidden width of each expert. Defaults to 64.
+        num_gates: number of gates sharing the experts (e.g. ``num_options``). Defaults to 1.
+        gate_in_features: gate input width when the gate reads another input than the experts
+            (passed as ``gate_input``). Defaults to ``in_features``.
+        gate: ``"softmax"`` (dense, the default when ``k is None``), ``"topk"`` (Shazeer et al.
+            2017 noisy top-k, the default otherwise; cost of the gate is linear in ``K``) or
+            ``"product_key"`` (noisy top-k over product keys, ``O(sqrt(K))``: use it for
+            thousands of experts, together with ``sparse_grad=True``).
+        noisy_gating: noisy top-k in training mode. Defaults to ``True``.
+        dispatch: ``"sparse"`` runs only the selected experts; ``"dense"`` runs every expert and
+            weights them (exact same output, for checks and small ``K``). The softmax gate is
+            always dense.
+        sparse_grad: sparse expert gradients (see :class:`ExpertBank`). Defaults to ``False``.
+        activation_class: expert hidden activation. Defaults to ``nn.ReLU``.
+        importance_weight, load_weight: weights of the balancing loss terms.
+        key_dim: query width of the product-key gate.
+
+    The balancing loss of the last forward (importance + load, Shazeer et al. 2017) is
+    :meth:`balancing_loss`; a loss module adds ``coef * moe_balancing_loss(network)`` to its
+    total after running ``network`` (``SoftOptionCriticLoss`` does so with ``balancing_coef``).
+    :meth:`expert_usage` gives the per-gate routing frequencies of the last batch for logging.
+    Neither is recorded inside ``torch.vmap``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> moe = MixtureOfExperts(4, 8, num_experts=16, k=2, num_gates=3)
+        >>> module = TensorDictModule(moe, in_keys=["observation", "option"], out_keys=["hidden"])
+        >>> td = TensorDict({"observation": torch.randn(5, 4), "option": torch.tensor([0, 1, 2, 0, 1])}, [5])
+        >>> module(td)["hidden"].shape
+        torch.Size([5, 8])
+        >>> moe.expert_usage().shape
+        torch.Size([3, 16])
+        >>> bool(moe.balancing_loss() >= 0)
+        True
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        num_experts: int,
+        k: int | None = None,
+        *,
+        hidden_features: int = 64,
+        num_gates: int = 1,
+        gate_in_features: int | None = None,
+        gate: GateKind | None = None,
+        noisy_gating: bool = True,
+        dispatch: Literal["sparse", "dense"] = "sparse",
+        sparse_grad: bool = False,
+        activation_class: type[nn.Module] = nn.ReLU,
+        importance_weight: float = 1.0,
+        load_weight: float = 1.0,
+        key_dim: int = 32,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(num_experts, int) or isinstance(num_experts, bool) or num_experts < 1:
+            raise ValueError(f"num_experts must be an int >= 1, got {num_experts!r}.")
+        if k is not None and (
+            not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= num_experts
+        ):
+            raise ValueError(
+                f"k must be None (dense softmax gate) or an int in [1, num_experts={num_experts}], got {k!r}."
+            )
+        if gate is None:
+            gate = "softmax" if k is None else "topk"
+        if gate not in ("softmax", "topk", "product_key"):
+            raise ValueError(f"gate must be one of 'softmax', 'topk', 'product_key', got {gate!r}.")
+        if gate != "softmax" and k is None:
+            raise ValueError(
+                f"gate={gate!r} needs k in [1, num_experts={num_experts}], got k=None."
+            )
+        if dispatch not in ("sparse", "dense"):
+            raise ValueError(f"dispatch must be 'sparse' or 'dense', got {dispatch!r}.")
+        self.in_features = in_features
+        self.out_features = out_features
+        self.num_experts = num_experts
+        self.num_gates = num_gates
+        self.k = k if gate != "softmax" else num_experts
+        self.gate_kind = gate
+        self.dispatch = dispatch
+        self.gate_in_features = in_features if gate_in_features is None else gate_in_features
+        self.experts = ExpertBank(
+            in_features,
+            out_features,
+            num_experts,
+            hidden_features=hidden_features,
+            activation_class=activation_class,
+            sparse_grad=sparse_grad,
+            device=device,
+            dtype=dtype,
+        )
+        balance = {"importance_weight": importance_weight, "load_weight": load_weight}
+        if gate == "softmax":
+            self.gate = SoftmaxGate(self.gate_in_features, num_experts, num_gates)
+        elif gate == "topk":
+            self.gate = NoisyTopKGate(
+                self.gate_in_features,
+                num_experts,
+                k,
+                num_gates=num_gates,
+                noisy_gating=noisy_gating,
+                **balance,
+            )
+        else:
+            self.gate = ProductKeyTopKGate(
+                self.gate_in_features,
+                num_experts,
+                k,
+                num_gates=num_gates,
+                key_dim=key_dim,
+                noisy_gating=noisy_gating,
+                **balance,
+            )
+        self.gate.to(device=device, dtype=dtype)
+        self._last_balancing_loss: torch.Tensor | None = None
+        self._last_usage: torch.Tensor | None = None
+
+    def _check_inputs(
+        self, x: torch.Tensor, gate_index: torch.Tensor | None, gate_input: torch.Tensor | None
+    ):
+        if x.shape[-1] != self.in_features:
+            raise ValueError(
+                f"input width must equal in_features={self.in_features}, got x.shape={tuple(x.shape)}."
+            )
+        batch_shape = x.shape[:-1]
+        if gate_input is None:
+            if self.gate_in_features != self.in_features:
+                raise ValueError(
+                    f"gate_in_features={self.gate_in_features} differs from in_features={self.in_features}: "
+                    "pass gate_input."
+                )
+            gate_input = x
+        elif gate_input.shape[-1] != self.gate_in_features:
+            raise ValueError(
+                f"gate_input width must equal gate_in_features={self.gate_in_features}, "
+                f"got gate_input.shape={tuple(gate_input.shape)}."
+            )
+        if gate_index is None:
+            if self.num_gates != 1:
+                raise ValueError(f"gate_index is required when num_gates={self.num_gates} > 1.")
+            gate_index = torch.zeros(batch_shape, dtype=torch.long, device=x.device)
+        else:
+            if gate_index.shape != batch_shape and gate_index.shape == (*batch_shape, 1):
+                gate_index = gate_index.squeeze(-1)  # accept [*B, 1] option tensors too
+            gate_index = gate_index.long().expand(batch_shape)
+            if (
+                not torch.compiler.is_compiling()
+                and not _is_functorch_batched(gate_index)
+                and gate_index.numel()
+            ):
+                low, high = int(gate_index.min()), int(gate_index.max())
+                if low < 0 or high >= self.num_gates:
+                    raise IndexError(
+                        f"gate_index (option) must be in [0, num_gates - 1] = [0, {self.num_gates - 1}], "
+                        f"got values in [{low}, {high}]."
+                    )
+        return gate_index, gate_input
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        gate_index: torch.Tensor | None = None,
+        gate_input: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Mix the experts: ``[*B, in_features] -> [*B, out_features]``.
+
+        Args:
+            x: expert input.
+            gate_index: ``[*B]`` int64 gate (option) of each sample; optional when ``num_gates == 1``.
+            gate_input: gate input, when it differs from ``x``.
+        """
+        gate_index, gate_input = self._check_inputs(x, gate_index, gate_input)
+        batch_shape = x.shape[:-1]
+        flat_x = x.reshape(-1, self.in_features)
+        flat_gate_input = gate_input.reshape(-1, self.gate_in_features)
+        flat_index = gate_index.reshape(-1)
+        routing: GateOutput = self.gate(flat_gate_input, flat_index)
+        if routing.indices is None:
+            out = torch.einsum("ne,neo->no", routing.weights, self.experts.forward_all(flat_x))
+        elif self.dispatch == "dense":
+            full = torch.zeros_like(flat_x[:, :1]).expand(-1, self.num_experts)
+            full = full.scatter(-1, routing.indices, routing.weights)
+            out = torch.einsum("ne,neo->no", full, self.experts.forward_all(flat_x))
+        else:
+            selected = self.experts.forward_selected(flat_x, routing.indices)  # [N, k, out]
+            out = (routing.weights.unsqueeze(-1) * selected).sum(1)
+        if not _is_functorch_batched(flat_x) and not _is_functorch_batched(routing.weights):
+            self._record(routing, flat_index)
+        return out.reshape(*batch_shape, self.out_features)
+
+    def _record(self, routing: GateOutput, gate_index: torch.Tensor) -> None:
+        self._last_balancing_loss = routing.balancing_loss
+        with torch.no_grad():
+            counts = torch.zeros(self.num_gates, device=gate_index.device).index_add_(
+                0, gate_index, torch.ones_like(gate_index, dtype=torch.float32)
+            )
+            usage = torch.zeros(self.num_gates * self.num_experts, device=gate_index.device)
+            if routing.indices is None:
+                flat = gate_index.unsqueeze(-1) * self.num_experts + torch.arange(
+                    self.num_experts, device=gate_index.device
+                )
+                usage.index_add_(0, flat.reshape(-1), routing.weights.detach().float().reshape(-1))
+            else:
+                flat = gate_index.unsqueeze(-1) * self.num_experts + routing.indices
+                usage.index_add_(
+                    0, flat.reshape(-1), torch.ones(flat.numel(), device=gate_index.device)
+                )
+                counts = counts * self.k  # fractions of the k routing slots of each gate
+            self._last_usage = usage.view(self.num_gates, self.num_experts) / counts.clamp_min(
+                1.0
+            ).unsqueeze(-1)
+
+    def balancing_loss(self) -> torch.Tensor:
+        """Importance + load balancing loss of the last forward (a zero tensor if none yet)."""
+        if self._last_balancing_loss is None:
+            return self.experts.bias2.new_zeros(())
+        return self._last_balancing_loss
+
+    def expert_usage(self) -> torch.Tensor:
+        """``[num_gates, num_experts]``: share of each gate's routing slots given to each expert
+        in the last batch (rows of gates that saw samples sum to one)."""
+        if self._last_usage is None:
+            return torch.zeros(self.num_gates, self.num_experts)
+        return self._last_usage
+
+    def extra_repr(self) -> str:
+        return f"gate={self.gate_kind!r}, k={self.k}, num_gates={self.num_gates}, dispatch={self.dispatch!r}"
+
+
+def moe_balancing_loss(module: nn.Module) -> torch.Tensor:
+    """Sum of :meth:`MixtureOfExperts.balancing_loss` over every MoE layer inside ``module``.
+
+    Call it right after the forward pass whose routing should be balanced.
+
+    Examples:
+        >>> import torch
+        >>> net = torch.nn.Sequential(MixtureOfExperts(3, 4, 8, k=2), torch.nn.ReLU(), MixtureOfExperts(4, 2, 8, k=2))
+        >>> _ = net(torch.randn(16, 3))
+        >>> moe_balancing_loss(net).shape
+        torch.Size([])
+    """
+    losses = [m.balancing_loss() for m in module.modules() if isinstance(m, MixtureOfExperts)]
+    if not losses:
+        param = next(module.parameters(), None)
+        return torch.zeros((), device=param.device if param is not None else None)
+    return torch.stack([loss.to(losses[0].device) for loss in losses]).sum()
+
+
+def moe_expert_usage(module: nn.Module) -> dict[str, torch.Tensor]:
+    """Submodule name -> ``[num_gates, num_experts]`` routing frequencies of the last batch."""
+    return {
+        name: m.expert_usage()
+        for name, m in module.named_modules()
+        if isinstance(m, MixtureOfExperts)
+    }
