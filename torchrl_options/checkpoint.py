@@ -22,7 +22,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["save_checkpoint", "load_checkpoint", "to_weights_only", "get_rng_states", "set_rng_states"]
+__all__ = [
+    "save_checkpoint",
+    "load_checkpoint",
+    "to_weights_only",
+    "get_rng_states",
+    "set_rng_states",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -43,14 +49,20 @@ def to_weights_only(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Mapping):
-        return {k if isinstance(k, (str, int)) else str(k): to_weights_only(v) for k, v in obj.items()}
+        return {
+            k if isinstance(k, (str, int)) else str(k): to_weights_only(v) for k, v in obj.items()
+        }
     if isinstance(obj, tuple):
         return tuple(to_weights_only(v) for v in obj)
     if isinstance(obj, list):
         return [to_weights_only(v) for v in obj]
-    if obj is None or isinstance(obj, (bool, int, float, str, torch.Size, torch.dtype, torch.device)):
+    if obj is None or isinstance(
+        obj, (bool, int, float, str, torch.Size, torch.dtype, torch.device)
+    ):
         return obj
-    raise TypeError(f"cannot store an object of type {type(obj).__name__} in a weights_only checkpoint")
+    raise TypeError(
+        f"cannot store an object of type {type(obj).__name__} in a weights_only checkpoint"
+    )
 
 
 def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> Path:
@@ -94,7 +106,9 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
     return path
 
 
-def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``."""
     return torch.load(Path(path), map_location=map_location, weights_only=True)
 

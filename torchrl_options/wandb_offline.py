@@ -1,0 +1,85 @@
+"""Read the history of an offline Weights & Biases run back from its ``.wandb`` file.
+
+wandb >= 0.20 no longer ships a Python reader for its run files (the old
+``wandb.sdk.internal.datastore``), and ``wandb sync`` needs a server. The file is a LevelDB-log
+stream of protobuf ``Record`` messages (a 7-byte header, then 32 KiB blocks of chunks with a
+4-byte checksum, a 2-byte length and a 1-byte type: full, first, middle or last); this module
+decodes it with wandb's own protobuf classes so that tests and users can check what a run logged.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+from typing import Any
+
+__all__ = ["find_offline_runs", "read_offline_history"]
+
+_HEADER = b":W&B"
+_HEADER_SIZE = 7
+_BLOCK_SIZE = 32 * 1024
+_CHUNK_HEADER = 7
+_FULL, _FIRST, _MIDDLE, _LAST = 1, 2, 3, 4
+
+
+def find_offline_runs(root: str | Path) -> list[Path]:
+    """All ``offline-run-*`` directories under ``root`` (searched recursively), oldest first."""
+    return sorted(Path(root).rglob("offline-run-*"))
+
+
+def _records(data: bytes) -> list[bytes]:
+    if not data.startswith(_HEADER):
+        raise ValueError("not a W&B run file (bad header)")
+    records, pending, pos = [], b"", _HEADER_SIZE
+    while pos + _CHUNK_HEADER <= len(data):
+        left_in_block = _BLOCK_SIZE - pos % _BLOCK_SIZE
+        if left_in_block < _CHUNK_HEADER:  # block trailer padding
+            pos += left_in_block
+            continue
+        _checksum, length, kind = struct.unpack("<IHB", data[pos : pos + _CHUNK_HEADER])
+        if kind == 0 and length == 0:  # zero padding up to the end of the block
+            pos += left_in_block
+            continue
+        chunk = data[pos + _CHUNK_HEADER : pos + _CHUNK_HEADER + length]
+        pos += _CHUNK_HEADER + length
+        if kind == _FULL:
+            records.append(chunk)
+        elif kind == _FIRST:
+            pending = chunk
+        elif kind == _MIDDLE:
+            pending += chunk
+        elif kind == _LAST:
+            records.append(pending + chunk)
+            pending = b""
+    return records
+
+
+def read_offline_history(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The logged history rows (``run.log`` payloads) of one offline run directory.
+
+    Args:
+        run_dir: a ``wandb/offline-run-*`` directory (or the ``.wandb`` file itself).
+
+    Returns:
+        One dict per logged row, keys as logged (``"train/loss"``), values decoded from JSON.
+    """
+    from wandb.proto import wandb_internal_pb2
+
+    run_dir = Path(run_dir)
+    files = [run_dir] if run_dir.is_file() else sorted(run_dir.glob("run-*.wandb"))
+    if not files:
+        raise FileNotFoundError(f"no run-*.wandb file in {run_dir}")
+    rows = []
+    for raw in _records(files[0].read_bytes()):
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(raw)
+        if record.WhichOneof("record_type") != "history":
+            continue
+        rows.append(
+            {
+                (item.key or "/".join(item.nested_key)): json.loads(item.value_json)
+                for item in record.history.item
+            }
+        )
+    return rows
