@@ -1,0 +1,479 @@
+"""Meta-Experience Replay (Riemer et al. 2019) around any TorchRL ``LossModule``.
+
+Reptile-style meta-updates over reservoir replay (DESIGN.md §4, paper eqs. 6-8 and 18), and
+the first-order gradient-alignment objective of eq. 18 as an alternative meta objective.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import ReplayBuffer
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["MetaExperienceReplay"]
+
+_POSITIONS = ("first", "last", "random")
+_OBJECTIVES = ("reptile", "gradient_alignment")
+
+
+def _flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    return sum((x * y).sum() for x, y in zip(a, b))
+
+
+def _cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    dot = _flat_dot(a, b)
+    norm = (_flat_dot(a, a) * _flat_dot(b, b)).sqrt()
+    return dot / norm.clamp_min(1e-12)
+
+
+def _check(condition: bool, name: str, accepted: str, value: object) -> None:
+    if not condition:
+        raise ValueError(f"{name} must be {accepted}, got {value!r}.")
+
+
+class MetaExperienceReplay:
+    """Meta-Experience Replay updater for a TorchRL loss and a reservoir replay buffer.
+
+    Implements Algorithm 1 of Riemer et al. (2019), adapted to minibatches of transitions
+    (DESIGN.md §4). For each incoming (current) batch, with θ₀ the parameters on entry:
+
+    1. ``num_inner_batches`` (s) times: build an inner batch of ``inner_batch_steps`` (k)
+       minibatches — the current batch (**always**, once) plus k−1 minibatches sampled from
+       the replay buffer — and take one plain SGD step with lr ``inner_lr`` (α) on each, in
+       sequence. Then the within-batch Reptile step θ ← θᵢ,₀ + β (θ − θᵢ,₀), with θᵢ,₀ the
+       parameters at the start of inner batch i and β = ``within_batch_meta_lr``.
+    2. The across-batch Reptile step θ ← θ₀ + γ (θ − θ₀), γ = ``across_batch_meta_lr``.
+    3. If ``extend_buffer``, the current batch is offered to the buffer (after the update, as
+       in Algorithm 1, so it is never drawn as its own memory).
+
+    To first order these updates minimise eq. 18, E[L_i + L_j − α ∂L_i/∂θ · ∂L_j/∂θ]: they
+    reward gradient alignment (transfer, eq. 6) and punish conflict (interference, eq. 7).
+    With ``meta_objective="gradient_alignment"`` eq. 18 is optimised directly instead: each
+    inner batch is one SGD step on ``L_cur + mean_j L_j − alignment_coef · mean_j
+    ∇L_cur·∇L_j`` computed by double backward (``create_graph=True``); β and γ still apply
+    (keep them at 1 for plain eq. 18).
+
+    The inner steps are plain SGD on purpose: the authors' code used Adam there, which breaks
+    the Reptile interpretation (DESIGN.md §4). An outer optimiser can be combined through
+    ``meta_optimizer``: the MER displacement is then turned into a pseudo-gradient
+    ``(θ₀ − θ_MER) / inner_lr`` (so ``SGD(lr=inner_lr)`` reproduces pure MER), θ is reset to
+    θ₀ and ``meta_optimizer.step()`` is called — Reptile with an Adam outer loop, as in
+    Nichol et al. (2018).
+
+    The loss must return a TensorDict; its ``loss_*`` entries are summed. Parameters are
+    ``loss_module.parameters()`` that require grad: these cover the ``TensorDictParams`` of
+    TorchRL losses (e.g. the vmapped critics of ``SACLoss``, ``actor_network_params``,
+    ``log_alpha``) and are the same tensors the actor used for collection holds. Target
+    parameters are buffers in TorchRL (``target_*_params``), so they are never touched: move
+    them with :class:`~torchrl.objectives.SoftUpdate` after :meth:`update`. Parameters whose
+    name has a ``target_`` component are excluded defensively.
+
+    While the buffer holds fewer than ``min_memory_size`` items (start of training) only
+    the current batch is used (k is effectively 1 and ``grad_cosine`` is NaN).
+
+    Args:
+        loss_module (nn.Module): a LossModule (or any module mapping a TensorDict to a
+            TensorDict with ``loss_*`` entries).
+        replay_buffer (ReplayBuffer): the memory, typically a ``TensorDictReplayBuffer`` with
+            a :class:`~torchrl_options.data.ReservoirWriter`.
+
+    Keyword Args:
+        inner_lr (float): α, the lr of the inner SGD steps. Must be > 0.
+        within_batch_meta_lr (float): β in (0, 1]. Defaults to 1.
+        across_batch_meta_lr (float): γ in (0, 1]. Defaults to 1.
+        num_inner_batches (int): s >= 1. Defaults to 1.
+        inner_batch_steps (int): k >= 1, minibatches per inner batch, the current one
+            included. Defaults to 2 (current + one memory batch).
+        memory_batch_size (int, optional): size of each memory minibatch. Defaults to the
+            current batch's size.
+        min_memory_size (int, optional): buffer length below which no memory is used.
+            Defaults to 1 (any non-empty buffer is sampled, with replacement).
+        current_batch_position (str): where the current batch sits in each inner batch:
+            ``"first"``, ``"last"`` or ``"random"`` (Riemer et al. shuffle). Defaults to
+            ``"random"``.
+        meta_objective (str): ``"reptile"`` (MER) or ``"gradient_alignment"`` (eq. 18).
+        alignment_coef (float): α of eq. 18 (``gradient_alignment`` only). Defaults to 0.
+        meta_optimizer (torch.optim.Optimizer, optional): outer optimiser over the same
+            parameters; ``None`` (default) is pure MER.
+        max_grad_norm (float, optional): clip each inner gradient to this global norm.
+        exact_grad_cosine (bool): in ``reptile`` mode, spend one extra backward per inner
+            batch so ``grad_cosine`` compares current and memory gradients at the same θ;
+            by default it reuses the inner-step gradients (taken O(α) apart). Defaults to
+            ``False``.
+        extend_buffer (bool): offer the current batch to the buffer after the update.
+            Defaults to ``True``.
+        parameters (iterable of tensors, optional): override the parameters to update.
+        generator (torch.Generator, optional): RNG for ``current_batch_position="random"``.
+
+    :meth:`update` returns a TensorDict with: every scalar entry of the loss averaged over
+    all inner steps (``loss_*``, ``alpha``...), ``current_loss`` / ``memory_loss`` (summed loss
+    on current / memory minibatches; not named ``loss_*`` so that summing ``loss_*`` entries
+    of the result does not count them twice), ``grad_cosine`` and ``grad_dot`` (current vs memory
+    gradient, averaged over inner batches; > 0 transfer, < 0 interference), ``alignment_dot``
+    (the differentiated eq. 18 term, NaN in ``reptile`` mode), ``num_memory_batches``,
+    ``num_inner_steps`` and ``meta_step_norm`` = ‖θ_new − θ₀‖.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+        >>> from torchrl_options.data import ReservoirWriter
+        >>> from torchrl_options.objectives import MetaExperienceReplay
+        >>> class MSELoss(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.net = TensorDictModule(torch.nn.Linear(3, 1), ["x"], ["pred"])
+        ...     def forward(self, td):
+        ...         td = self.net(td.copy())
+        ...         return TensorDict({"loss_mse": (td["pred"] - td["y"]).pow(2).mean()})
+        >>> rb = TensorDictReplayBuffer(
+        ...     storage=LazyTensorStorage(1000), writer=ReservoirWriter(seed=0),
+        ...     sampler=RandomSampler())
+        >>> mer = MetaExperienceReplay(MSELoss(), rb, inner_lr=0.03,
+        ...     within_batch_meta_lr=0.5, across_batch_meta_lr=1.0,
+        ...     num_inner_batches=2, inner_batch_steps=3)
+        >>> for _ in range(3):
+        ...     batch = TensorDict({"x": torch.randn(16, 3), "y": torch.randn(16, 1)}, [16])
+        ...     out = mer.update(batch)
+        >>> len(rb), int(out["num_memory_batches"]), int(out["num_inner_steps"])
+        (48, 4, 6)
+        >>> bool(-1 <= out["grad_cosine"] <= 1)
+        True
+    """
+
+    def __init__(
+        self,
+        loss_module: nn.Module,
+        replay_buffer: ReplayBuffer,
+        *,
+        inner_lr: float,
+        within_batch_meta_lr: float = 1.0,
+        across_batch_meta_lr: float = 1.0,
+        num_inner_batches: int = 1,
+        inner_batch_steps: int = 2,
+        memory_batch_size: int | None = None,
+        min_memory_size: int = 1,
+        current_batch_position: str = "random",
+        meta_objective: str = "reptile",
+        alignment_coef: float = 0.0,
+        meta_optimizer: torch.optim.Optimizer | None = None,
+        max_grad_norm: float | None = None,
+        exact_grad_cosine: bool = False,
+        extend_buffer: bool = True,
+        parameters: Iterable[torch.Tensor] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        _check(inner_lr > 0, "inner_lr", "> 0", inner_lr)
+        _check(
+            0 < within_batch_meta_lr <= 1, "within_batch_meta_lr", "in (0, 1]", within_batch_meta_lr
+        )
+        _check(
+            0 < across_batch_meta_lr <= 1, "across_batch_meta_lr", "in (0, 1]", across_batch_meta_lr
+        )
+        for name, value in (
+            ("num_inner_batches", num_inner_batches),
+            ("inner_batch_steps", inner_batch_steps),
+            ("min_memory_size", min_memory_size),
+        ):
+            _check(isinstance(value, int) and value >= 1, name, "an int >= 1", value)
+        _check(
+            memory_batch_size is None or memory_batch_size >= 1,
+            "memory_batch_size",
+            ">= 1 or None",
+            memory_batch_size,
+        )
+        _check(
+            current_batch_position in _POSITIONS,
+            "current_batch_position",
+            f"one of {_POSITIONS}",
+            current_batch_position,
+        )
+        _check(
+            meta_objective in _OBJECTIVES, "meta_objective", f"one of {_OBJECTIVES}", meta_objective
+        )
+        _check(
+            alignment_coef >= 0 and (not alignment_coef or meta_objective == "gradient_alignment"),
+            "alignment_coef",
+            ">= 0 and is only used with meta_objective='gradient_alignment'",
+            alignment_coef,
+        )
+        _check(
+            max_grad_norm is None or max_grad_norm > 0,
+            "max_grad_norm",
+            "> 0 or None",
+            max_grad_norm,
+        )
+        self.loss_module = loss_module
+        self.replay_buffer = replay_buffer
+        self.inner_lr = float(inner_lr)
+        self.within_batch_meta_lr = float(within_batch_meta_lr)
+        self.across_batch_meta_lr = float(across_batch_meta_lr)
+        self.num_inner_batches = num_inner_batches
+        self.inner_batch_steps = inner_batch_steps
+        self.memory_batch_size = memory_batch_size
+        self.min_memory_size = min_memory_size
+        self.current_batch_position = current_batch_position
+        self.meta_objective = meta_objective
+        self.alignment_coef = float(alignment_coef)
+        self.meta_optimizer = meta_optimizer
+        self.max_grad_norm = max_grad_norm
+        self.exact_grad_cosine = exact_grad_cosine
+        self.extend_buffer = extend_buffer
+        self.generator = generator
+        self.params = self._collect_parameters(loss_module, parameters)
+        if meta_optimizer is not None:
+            in_optimizer = {id(p) for group in meta_optimizer.param_groups for p in group["params"]}
+            missing = [p for p in self.params if id(p) not in in_optimizer]
+            if missing:
+                raise ValueError(
+                    f"meta_optimizer must hold all {len(self.params)} MER parameters; "
+                    f"{len(missing)} are missing."
+                )
+
+    @staticmethod
+    def _collect_parameters(
+        loss_module: nn.Module, parameters: Iterable[torch.Tensor] | None
+    ) -> list[torch.Tensor]:
+        if parameters is not None:
+            params = [p for p in parameters if p.requires_grad]
+        else:
+            params = []
+            for name, param in loss_module.named_parameters():
+                if any(part.startswith("target_") for part in name.split(".")):
+                    logger.warning("MER skips target parameter %s (SoftUpdate owns it).", name)
+                    continue
+                if param.requires_grad:
+                    params.append(param)
+        if not params:
+            raise ValueError("MetaExperienceReplay found no trainable parameters.")
+        # Two parameters over the same memory would be moved twice by every SGD/Reptile
+        # step (disjoint views of one storage, e.g. consolidated params, are fine).
+        spans = []
+        for index, param in enumerate(params):
+            extent = 1 + sum(
+                (size - 1) * stride for size, stride in zip(param.shape, param.stride())
+            )
+            start = param.data_ptr()
+            spans.append((start, start + extent * param.element_size(), index))
+        spans.sort()
+        for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
+            if start < end:
+                raise ValueError(
+                    f"parameters {first} and {second} share memory; pass `parameters=` with "
+                    "each tensor once."
+                )
+        return params
+
+    # ------------------------------------------------------------------ losses and grads
+    def _loss(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
+        # A shallow copy: losses may write keys into their input, and the current batch
+        # is reused for every inner batch and finally stored in the buffer.
+        out = self.loss_module(batch.copy())
+        if not isinstance(out, TensorDictBase):
+            raise TypeError(f"The loss module must return a TensorDict, got {type(out).__name__}.")
+        loss_keys = [key for key in out.keys() if isinstance(key, str) and key.startswith("loss_")]
+        if not loss_keys:
+            raise KeyError(f"The loss module returned no 'loss_*' entry: {list(out.keys())}.")
+        total = sum(out.get(key) for key in loss_keys)
+        return total, out
+
+    def _grads(
+        self, total: torch.Tensor, create_graph: bool = False, retain_graph: bool = False
+    ) -> list[torch.Tensor]:
+        grads = torch.autograd.grad(
+            total,
+            self.params,
+            allow_unused=True,
+            create_graph=create_graph,
+            retain_graph=retain_graph or create_graph,
+        )
+        return [torch.zeros_like(p) if g is None else g for p, g in zip(self.params, grads)]
+
+    def _clip(self, grads: list[torch.Tensor]) -> list[torch.Tensor]:
+        if self.max_grad_norm is None:
+            return grads
+        norm = _flat_dot(grads, grads).sqrt()
+        scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
+        return [g * scale for g in grads]
+
+    @torch.no_grad()
+    def _sgd_step(self, grads: list[torch.Tensor]) -> None:
+        torch._foreach_add_(self.params, grads, alpha=-self.inner_lr)
+
+    @torch.no_grad()
+    def _interpolate(self, start: list[torch.Tensor], weight: float) -> None:
+        """θ ← start + weight · (θ − start); a no-op (bit-exact) for weight = 1."""
+        if weight == 1.0:
+            return
+        for param, origin in zip(self.params, start):
+            param.copy_(origin + weight * (param - origin))
+
+    def _snapshot(self) -> list[torch.Tensor]:
+        return [p.detach().clone() for p in self.params]
+
+    # ------------------------------------------------------------------ batches
+    def _memory_batches(self, batch_size: int) -> list[TensorDictBase]:
+        if len(self.replay_buffer) < self.min_memory_size:
+            return []
+        size = self.memory_batch_size or batch_size
+        return [self.replay_buffer.sample(size) for _ in range(self.inner_batch_steps - 1)]
+
+    def _current_index(self, num_memory: int) -> int:
+        if self.current_batch_position == "first" or num_memory == 0:
+            return 0
+        if self.current_batch_position == "last":
+            return num_memory
+        return int(torch.randint(num_memory + 1, (), generator=self.generator))
+
+    # ------------------------------------------------------------------ update
+    @torch.enable_grad()
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """Runs the MER meta-update for one incoming batch (see the class docstring).
+
+        Args:
+            batch (TensorDictBase): the current batch, flat (``batch.ndim == 1``).
+
+        Returns:
+            a TensorDict of detached scalar losses and diagnostics.
+        """
+        if batch.ndim != 1:
+            raise ValueError(
+                f"MER expects a flat current batch (ndim=1), got batch_size={batch.batch_size}; "
+                "use batch.reshape(-1)."
+            )
+        start = self._snapshot()
+        log = _Log()
+        for _ in range(self.num_inner_batches):
+            inner_start = self._snapshot() if self.within_batch_meta_lr != 1.0 else None
+            memory = self._memory_batches(batch.shape[0])
+            log.num_memory_batches += len(memory)
+            if self.meta_objective == "reptile":
+                self._reptile_inner_batch(batch, memory, log)
+            else:
+                self._alignment_inner_batch(batch, memory, log)
+            if inner_start is not None:
+                self._interpolate(inner_start, self.within_batch_meta_lr)
+        self._interpolate(start, self.across_batch_meta_lr)
+        with torch.no_grad():
+            step = [param - origin for param, origin in zip(self.params, start)]
+            step_norm = _flat_dot(step, step).sqrt()
+        if self.meta_optimizer is not None:
+            self._outer_step(start)
+        if self.extend_buffer:
+            self.replay_buffer.extend(batch)
+        return log.result(step_norm)
+
+    def _reptile_inner_batch(
+        self, batch: TensorDictBase, memory: list[TensorDictBase], log: _Log
+    ) -> None:
+        position = self._current_index(len(memory))
+        sequence = list(memory)
+        sequence.insert(position, batch)
+        current_grads = memory_grads = None
+        for index, minibatch in enumerate(sequence):
+            is_current = index == position
+            total, out = self._loss(minibatch)
+            grads = self._grads(total)
+            log.add(out, total, is_current)
+            if is_current:
+                current_grads = grads
+                if self.exact_grad_cosine and memory:
+                    # one extra backward: a memory gradient at the current batch's θ
+                    memory_grads = self._grads(self._loss(memory[0])[0])
+            elif memory_grads is None:
+                memory_grads = grads  # the first memory batch of the sequence
+            self._sgd_step(self._clip(grads))
+        if memory:
+            with torch.no_grad():
+                log.add_alignment(current_grads, memory_grads)
+
+    def _alignment_inner_batch(
+        self, batch: TensorDictBase, memory: list[TensorDictBase], log: _Log
+    ) -> None:
+        current_total, current_out = self._loss(batch)
+        log.add(current_out, current_total, True)
+        if not memory:
+            self._sgd_step(self._clip(self._grads(current_total)))
+            return
+        # Double backward only when the dot product is differentiated (alignment_coef > 0).
+        differentiate = self.alignment_coef > 0
+        current_grads = self._grads(current_total, differentiate, retain_graph=True)
+        objective = current_total
+        dots = []
+        for minibatch in memory:
+            total, out = self._loss(minibatch)
+            log.add(out, total, False)
+            grads = self._grads(total, differentiate, retain_graph=True)
+            dot = _flat_dot(current_grads, grads)
+            dots.append(dot.detach())
+            objective = objective + (total - self.alignment_coef * dot) / len(memory)
+            with torch.no_grad():
+                log.add_alignment(current_grads, grads)
+        log.alignment_dots.append(torch.stack(dots).mean())
+        self._sgd_step(self._clip(self._grads(objective)))
+
+    @torch.no_grad()
+    def _outer_step(self, start: list[torch.Tensor]) -> None:
+        # Reptile with an outer optimiser: the displacement is a pseudo-gradient, scaled
+        # by 1/inner_lr so that SGD(lr=inner_lr) reproduces pure MER.
+        for param, origin in zip(self.params, start):
+            param.grad = (origin - param) / self.inner_lr
+            param.copy_(origin)
+        self.meta_optimizer.step()
+        self.meta_optimizer.zero_grad(set_to_none=True)
+
+
+class _Log:
+    """Accumulates detached scalars over the inner steps of one update."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.num_steps = 0
+        self.current: list[torch.Tensor] = []
+        self.memory: list[torch.Tensor] = []
+        self.cosines: list[torch.Tensor] = []
+        self.dots: list[torch.Tensor] = []
+        self.alignment_dots: list[torch.Tensor] = []
+        self.num_memory_batches = 0
+
+    def add(self, out: TensorDictBase, total: torch.Tensor, is_current: bool) -> None:
+        self.num_steps += 1
+        (self.current if is_current else self.memory).append(total.detach())
+        for key, value in out.items():
+            if (
+                isinstance(key, str)
+                and isinstance(value, torch.Tensor)
+                and value.numel() == 1
+                and value.is_floating_point()
+            ):
+                value = value.detach().reshape(())
+                self.sums[key] = self.sums[key] + value if key in self.sums else value
+
+    def add_alignment(self, current: list[torch.Tensor], memory: list[torch.Tensor]) -> None:
+        self.cosines.append(_cosine(current, memory).detach())
+        self.dots.append(_flat_dot(current, memory).detach())
+
+    def result(self, step_norm: torch.Tensor) -> TensorDictBase:
+        def mean(values: list[torch.Tensor]) -> torch.Tensor:
+            return torch.stack(values).mean() if values else torch.tensor(math.nan)
+
+        out = {key: value / self.num_steps for key, value in self.sums.items()}
+        out.update(
+            current_loss=mean(self.current),
+            memory_loss=mean(self.memory),
+            grad_cosine=mean(self.cosines),
+            grad_dot=mean(self.dots),
+            alignment_dot=mean(self.alignment_dots),
+            num_memory_batches=torch.tensor(self.num_memory_batches),
+            num_inner_steps=torch.tensor(self.num_steps),
+            meta_step_norm=step_norm.detach(),
+        )
+        return TensorDict(out, batch_size=[])
