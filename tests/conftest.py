@@ -20,3 +20,5 @@ torch.set_num_threads(1)
 def _seed_everything():
     torch.manual_seed(0)
     yield
+    # Closing a batched env raises torch's thread count (torchrl BatchedEnvBase.close): reset it.
+    torch.set_num_threads(1)

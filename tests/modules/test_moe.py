@@ -235,3 +235,12 @@ def test_gate_can_read_a_different_input_than_the_experts():
     usage = torch.zeros(8)
     usage.index_add_(0, expected_idx.flatten(), torch.ones(12))
     torch.testing.assert_close(moe.expert_usage()[0], usage / 12)
+
+
+def test_no_balancing_loss_is_computed_without_grad_mode():
+    moe = _make("topk", num_experts=8).train()
+    with torch.no_grad():
+        moe(torch.randn(16, 5))
+    assert moe.balancing_loss().item() == 0.0
+    moe(torch.randn(16, 5))
+    assert moe.balancing_loss().requires_grad

@@ -1,8 +1,40 @@
 """TensorDict modules: Mixture-of-Experts layers and gates, option heads, the option actor."""
 
+from torchrl_options.modules.builder import (
+    OptionAgent,
+    OptionPolicy,
+    make_option_agent,
+    make_option_policy,
+)
 from torchrl_options.modules.experts import ExpertBank
 from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, ProductKeyTopKGate, SoftmaxGate
+from torchrl_options.modules.heads import (
+    OptionHeadNet,
+    make_intra_option_critic,
+    make_option_value_critic,
+    make_termination_head,
+)
+from torchrl_options.modules.modular import (
+    ModularOptionCritic,
+    ModularOptionHeads,
+    make_modular_option_heads,
+)
 from torchrl_options.modules.moe import MixtureOfExperts, moe_balancing_loss, moe_expert_usage
+from torchrl_options.modules.option_actor import IntraOptionPolicyNet, make_intra_option_actor
+from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
+from torchrl_options.modules.option_selector import OptionSelector, epsilon_greedy_probs
+from torchrl_options.modules.option_state import (
+    make_option_env,
+    make_option_env_transforms,
+    make_option_primer,
+)
+from torchrl_options.modules.option_stats import (
+    expert_usage_per_option,
+    mean_option_duration,
+    option_log_dict,
+    option_termination_rate,
+    option_usage,
+)
 
 __all__ = [
     "ExpertBank",
@@ -13,4 +45,30 @@ __all__ = [
     "SoftmaxGate",
     "moe_balancing_loss",
     "moe_expert_usage",
+    # options (issue 3): option heads, call-and-return policy, option state, modular critic, stats
+    "IntraOptionPolicyNet",
+    "ModularOptionCritic",
+    "ModularOptionHeads",
+    "OptionAgent",
+    "OptionHeadNet",
+    "OptionMoE",
+    "OptionPolicy",
+    "OptionSelector",
+    "OptionwiseMLP",
+    "epsilon_greedy_probs",
+    "expert_usage_per_option",
+    "make_intra_option_actor",
+    "make_intra_option_critic",
+    "make_modular_option_heads",
+    "make_option_agent",
+    "make_option_env",
+    "make_option_env_transforms",
+    "make_option_policy",
+    "make_option_primer",
+    "make_option_value_critic",
+    "make_termination_head",
+    "mean_option_duration",
+    "option_log_dict",
+    "option_termination_rate",
+    "option_usage",
 ]

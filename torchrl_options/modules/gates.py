@@ -239,9 +239,18 @@ class NoisyTopKGate(_GateBase):
         top_values, top_indices = noisy.topk(top_count, dim=-1)
         indices = top_indices[:, : self.k]
         weights = top_values[:, : self.k].softmax(-1)
-        loss = self._balancing_loss(
-            clean, noisy, noise_std if use_noise else None, top_values, indices, weights, gate_index
-        )
+        if torch.is_grad_enabled():
+            loss = self._balancing_loss(
+                clean,
+                noisy,
+                noise_std if use_noise else None,
+                top_values,
+                indices,
+                weights,
+                gate_index,
+            )
+        else:  # nothing to train (e.g. collection): skip the O(N K) load estimate
+            loss = clean.new_zeros(())
         return GateOutput(indices, weights, loss)
 
     def _balancing_loss(
@@ -366,6 +375,8 @@ class ProductKeyTopKGate(_GateBase):
         col = idx2.gather(1, flat % k2)
         indices = row * n2 + col
         weights = best.softmax(-1)
+        if not torch.is_grad_enabled():  # nothing to train (e.g. collection)
+            return GateOutput(indices, weights, q.new_zeros(()))
         loss = self.importance_weight * _importance_loss(
             indices, weights, gate_index, self.num_gates, self.num_experts
         )
