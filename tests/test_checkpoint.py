@@ -78,3 +78,16 @@ def test_kill_during_write_leaves_previous_checkpoint_loadable(tmp_path):
     loaded = load_checkpoint(target)
     assert isinstance(loaded["version"], int)
     assert loaded["blob"].numel() in (10, 4_000_000)
+
+
+def test_replay_buffer_state_round_trips_through_a_checkpoint(tmp_path):
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    buffer.extend(TensorDict({"obs": torch.randn(4, 2), ("next", "reward"): torch.ones(4, 1)}, [4]))
+    save_checkpoint(tmp_path / "rb.pt", {"buffer": buffer.state_dict()})
+    restored = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    restored.load_state_dict(load_checkpoint(tmp_path / "rb.pt")["buffer"])
+    assert len(restored) == 4
+    torch.testing.assert_close(restored[:4]["obs"], buffer[:4]["obs"])
+    torch.testing.assert_close(restored[:4]["next", "reward"], buffer[:4]["next", "reward"])

@@ -14,6 +14,7 @@ import logging
 import os
 import random
 import tempfile
+from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -49,9 +50,21 @@ def to_weights_only(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Mapping):
-        return {
-            k if isinstance(k, (str, int)) else str(k): to_weights_only(v) for k, v in obj.items()
-        }
+        items = (
+            (k if isinstance(k, (str, int)) else str(k), to_weights_only(v)) for k, v in obj.items()
+        )
+        if not isinstance(obj, OrderedDict):
+            return dict(items)
+        out = OrderedDict(items)
+        # nn.Module and TensorDict state_dicts keep shapes/versions in ``_metadata``; torch.save
+        # keeps it, and a TensorDict (e.g. a replay buffer's storage) needs it to load back.
+        if hasattr(obj, "_metadata"):
+            out._metadata = to_weights_only(obj._metadata)
+        return out
+    if isinstance(
+        obj, torch.Size
+    ):  # before tuple: a TensorDict state_dict's batch size must stay a Size
+        return obj
     if isinstance(obj, tuple):
         return tuple(to_weights_only(v) for v in obj)
     if isinstance(obj, list):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import struct
+import time
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,8 @@ def find_offline_runs(root: str | Path) -> list[Path]:
     return sorted(Path(root).rglob("offline-run-*"))
 
 
-def _records(data: bytes) -> list[bytes]:
+def _records(data: bytes) -> tuple[list[bytes], bool]:
+    """The complete records in ``data``, and whether the data ended on a record boundary."""
     if not data.startswith(_HEADER):
         raise ValueError("not a W&B run file (bad header)")
     records, pending, pos = [], b"", _HEADER_SIZE
@@ -42,6 +44,8 @@ def _records(data: bytes) -> list[bytes]:
             pos += left_in_block
             continue
         chunk = data[pos + _CHUNK_HEADER : pos + _CHUNK_HEADER + length]
+        if len(chunk) < length:  # still being written
+            return records, False
         pos += _CHUNK_HEADER + length
         if kind == _FULL:
             records.append(chunk)
@@ -52,14 +56,21 @@ def _records(data: bytes) -> list[bytes]:
         elif kind == _LAST:
             records.append(pending + chunk)
             pending = b""
-    return records
+    return records, not pending
 
 
-def read_offline_history(run_dir: str | Path) -> list[dict[str, Any]]:
+def read_offline_history(run_dir: str | Path, *, timeout: float = 30.0) -> list[dict[str, Any]]:
     """The logged history rows (``run.log`` payloads) of one offline run directory.
+
+    wandb's service process writes the file asynchronously, and ``run.finish()`` can return
+    before the last records are on disk: this waits (up to ``timeout`` seconds) for the run's
+    ``exit`` record and a complete last record before reading the history.
 
     Args:
         run_dir: a ``wandb/offline-run-*`` directory (or the ``.wandb`` file itself).
+
+    Keyword Args:
+        timeout: seconds to wait for the run to be complete on disk; 0 reads what is there.
 
     Returns:
         One dict per logged row, keys as logged (``"train/loss"``), values decoded from JSON.
@@ -70,10 +81,20 @@ def read_offline_history(run_dir: str | Path) -> list[dict[str, Any]]:
     files = [run_dir] if run_dir.is_file() else sorted(run_dir.glob("run-*.wandb"))
     if not files:
         raise FileNotFoundError(f"no run-*.wandb file in {run_dir}")
+    deadline = time.monotonic() + timeout
+    while True:
+        raw_records, complete = _records(files[0].read_bytes())
+        records = []
+        for raw in raw_records:
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(raw)
+            records.append(record)
+        finished = complete and any(r.WhichOneof("record_type") == "exit" for r in records)
+        if finished or time.monotonic() >= deadline:
+            break
+        time.sleep(0.1)
     rows = []
-    for raw in _records(files[0].read_bytes()):
-        record = wandb_internal_pb2.Record()
-        record.ParseFromString(raw)
+    for record in records:
         if record.WhichOneof("record_type") != "history":
             continue
         rows.append(

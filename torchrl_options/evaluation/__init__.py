@@ -1,0 +1,28 @@
+"""Continual-learning metrics over the performance matrix R[i, j], and their plots."""
+
+from torchrl_options.evaluation.metrics import (
+    area_under_curve,
+    average_performance,
+    backward_transfer,
+    continual_metrics,
+    dm_control_return_range,
+    forgetting,
+    forward_transfer,
+    normalize_returns,
+    performance_matrix,
+)
+from torchrl_options.evaluation.plots import plot_learning_curves, plot_performance_matrix
+
+__all__ = [
+    "area_under_curve",
+    "average_performance",
+    "backward_transfer",
+    "continual_metrics",
+    "dm_control_return_range",
+    "forgetting",
+    "forward_transfer",
+    "normalize_returns",
+    "performance_matrix",
+    "plot_learning_curves",
+    "plot_performance_matrix",
+]

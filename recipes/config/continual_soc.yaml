@@ -1,0 +1,86 @@
+# Default continual run: finishes on a 2-core CPU in about 10 minutes and visibly learns.
+# Every key can be overridden on the command line: python recipes/continual_soc.py algo=sac seed=1
+# Other configs: --config-name benchmark (the real comparison), --config-name paper (GPU / cluster).
+
+algo: soc_moe_mer        # sac | sac_mer | soc | soc_moe | soc_moe_mer (the paper's method)
+modular: false           # modular option critic (paper §4.3): per-component gates at every layer
+seed: 0
+device: cpu
+num_threads: 1          # torch threads (small networks: 1 is fastest on CPU)
+run_dir: runs/continual_soc/${now:%Y-%m-%d_%H-%M-%S}
+resume: false            # continue the run in run_dir from its last checkpoint
+
+env:
+  tasks: [cartpole-balance, cartpole-balance_sparse, cartpole-swingup]   # one pass, in order
+  frames_per_task: 12000 # agent steps per task
+  frame_skip: 2          # action repeat
+  max_episode_steps: 500 # agent steps (1000 physics steps / frame_skip)
+  observable_mode: false # oracle baseline: append the mode one-hot to the observation
+
+model:
+  hidden: 256            # width of the dense layers (2 layers) of actors and critics
+  num_options: 2
+  num_experts: 16        # MoE experts shared across options (soc_moe*)
+  top_k: 2
+  expert_hidden: 64
+  gate: topk             # topk | product_key (thousands of experts) | softmax
+  sharing: components    # modular only: components | options | none
+
+loss:
+  gamma: 0.99
+  tau: 0.005             # SoftUpdate polyak rate
+  alpha_init: 0.2
+  fixed_alpha: false     # true: keep alpha = alpha_init
+  termination_reg: 0.01  # xi of eq. 17
+  balancing_coef: 0.01   # MoE importance + load loss weight
+
+optim:
+  lr: 3.0e-4
+  batch_size: 256
+  updates_per_batch: 64  # gradient updates per collected batch
+  init_random_frames: 1000
+  buffer_size: 100000
+  max_grad_norm: 10.0
+
+exploration:             # epsilon of the epsilon-greedy policy over options
+  eps_init: 0.5
+  eps_end: 0.05
+  annealing_frames: 10000
+
+mer:                     # Meta-Experience Replay (sac_mer, soc_moe_mer)
+  inner_lr: 3.0e-4       # alpha: plain SGD inner steps
+  within_batch_beta: 1.0 # beta: within-batch Reptile rate
+  across_batch_gamma: 0.3 # gamma: across-batch Reptile rate
+  num_batches: 1         # s
+  batches_per_step: 2    # k: the current batch + k-1 memory batches
+  memory_size: 50000     # reservoir capacity
+  meta_optimizer: adam   # adam | none: Adam on the Reptile displacement (see the MER docs)
+
+collector:
+  frames_per_batch: 250
+  num_workers: 1         # > 1: MultiSyncCollector over processes
+  backend: local         # local | ray | distributed (TorchRL distributed collectors)
+
+eval:
+  interval_frames: 6000  # evaluate every task seen so far and the next one
+  episodes: 2
+  video: false           # eval videos (MUJOCO_GL=egl)
+  reference_runs: []     # results.json of single-task runs from scratch, for forward transfer
+
+logger:
+  backend: wandb         # wandb | csv | none
+  mode: auto             # auto (online if WANDB_API_KEY is set) | online | offline
+  project: torchrl_options
+  exp_name: continual_soc
+
+checkpoint:
+  interval_frames: 6000
+
+hydra:
+  run:
+    dir: ${run_dir}
+  sweep:
+    dir: runs/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,327 @@
+"""Continual hierarchical RL on hidden-mode dm_control tasks (*Sharing Skills in Continual Learning*).
+
+Tasks arrive one after another on a continual schedule (one pass, never revisited); the agent is
+evaluated on every task seen so far and on the next one. ``algo=`` picks the learner:
+
+* ``sac`` — TorchRL's ``SACLoss``, plain fine-tuning (the baseline);
+* ``sac_mer`` — SAC with Meta-Experience Replay over a reservoir memory;
+* ``soc`` — Soft Option-Critic with dense per-option intra-option policies;
+* ``soc_moe`` — SOC whose intra-option policies are one Mixture of Experts with a gate per option;
+* ``soc_moe_mer`` — SOC + MoE + MER, the paper's method (the default).
+
+``modular=true`` swaps the option heads for the modular option critic (paper §4.3).
+
+Usage::
+
+    python recipes/continual_soc.py                                # default: ~10 min on 2 CPU cores
+    python recipes/continual_soc.py algo=sac seed=3
+    python recipes/continual_soc.py --config-name benchmark        # the real comparison
+    python recipes/continual_soc.py -m algo=sac,soc_moe_mer seed=0,1,2   # hydra multirun sweep
+    python recipes/continual_soc.py run_dir=runs/x resume=true     # continue a killed run
+
+Every run directory gets ``results.json`` (performance matrix, metrics, config, seed), PNG plots,
+a CSV log, a W&B run (offline unless ``WANDB_API_KEY`` is set or ``logger.mode=online``) and
+``checkpoint.pt``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (before dm_control is imported)
+
+import logging  # noqa: E402
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+import tqdm
+from continual_soc_io import (
+    RunLogger,
+    buffer_fingerprint,
+    continual_results,
+    plot_expert_usage,
+    summary_table,
+    write_json,
+)
+from continual_soc_utils import (
+    ConfigError,
+    is_option_algo,
+    make_agent,
+    make_collector,
+    make_env,
+    make_replay_buffer,
+    make_target_updater,
+    make_updater,
+    uses_mer,
+    validate_config,
+)
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_options.checkpoint import (
+    get_rng_states,
+    load_checkpoint,
+    save_checkpoint,
+    set_rng_states,
+)
+from torchrl_options.envs import evaluate_modes
+from torchrl_options.evaluation import plot_learning_curves, plot_performance_matrix
+from torchrl_options.modules import moe_expert_usage
+from torchrl_options.modules.option_stats import option_log_dict
+
+log = logging.getLogger("continual_soc")
+
+
+def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
+    """Deterministic mean return per task (greedy option, mean action)."""
+    return evaluate_modes(
+        agent.policy,
+        eval_env,
+        tasks,
+        num_episodes=int(cfg.eval.episodes),
+        max_steps=int(cfg.env.max_episode_steps),
+    )
+
+
+def train(cfg: DictConfig, run_dir: Path) -> dict:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / "checkpoint.pt"
+    tasks = [str(t) for t in cfg.env.tasks]
+    frames_per_task = int(cfg.env.frames_per_task)
+    total_frames = frames_per_task * len(tasks)
+    # Small networks at batch 1-256: one thread is fastest, and never oversubscribes a small CPU.
+    torch.set_num_threads(int(cfg.num_threads))
+    torch.manual_seed(int(cfg.seed))
+    np.random.seed(int(cfg.seed))
+
+    # --- state that a checkpoint restores -------------------------------------------------
+    state = {
+        "frames": 0,
+        "rows": {},
+        "curves": {t: [] for t in tasks},
+        "initial": None,
+        "wandb_id": None,
+        "next_eval": 0,
+        "next_ckpt": int(cfg.checkpoint.interval_frames),
+    }
+    checkpoint = None
+    if cfg.resume and ckpt_path.exists():
+        checkpoint = load_checkpoint(ckpt_path)
+        state.update(checkpoint["progress"])
+        log.info("resuming from %s at frame %d", ckpt_path, state["frames"])
+    elif cfg.resume:
+        log.warning("resume=true but no checkpoint in %s: starting from scratch", run_dir)
+
+    eval_env = make_env(cfg, seed=int(cfg.seed) + 10_000)
+    agent = make_agent(cfg, eval_env)
+    buffer = make_replay_buffer(cfg)
+    updater = make_updater(cfg, agent.loss, buffer)
+    target_updater = make_target_updater(cfg, agent.loss)
+    resume_info = {}
+    if checkpoint is not None:
+        agent.loss.load_state_dict(checkpoint["loss"])
+        agent.policy.load_state_dict(checkpoint["policy"])
+        updater.load_state_dict(checkpoint["updater"])
+        buffer.load_state_dict(checkpoint["buffer"])
+        set_rng_states(checkpoint["rng"])
+        resume_info = {
+            "resumed_from_frames": state["frames"],
+            "buffer_fingerprint_at_resume": buffer_fingerprint(buffer),
+        }
+    run_logger = RunLogger(cfg, run_dir, wandb_id=state["wandb_id"])
+    state["wandb_id"] = run_logger.wandb_id
+
+    collector = make_collector(
+        cfg, agent.policy, start_frames=state["frames"], total_frames=total_frames
+    )
+    progress = tqdm.tqdm(
+        total=total_frames,
+        initial=state["frames"],
+        desc=f"{cfg.algo}",
+        unit="frame",
+        file=sys.stderr,
+    )
+
+    def task_of(frames: int) -> int:
+        return min(max(frames - 1, 0) // frames_per_task, len(tasks) - 1)
+
+    def evaluation_point(frames: int) -> None:
+        at_task_end = frames > 0 and frames % frames_per_task == 0
+        seen = task_of(frames) + 1 if frames > 0 else 0
+        names = tasks if (at_task_end or frames == 0) else tasks[: min(seen + 1, len(tasks))]
+        returns = evaluate(agent, eval_env, cfg, names)
+        for name, value in returns.items():
+            state["curves"][name].append([frames, float(value)])
+        if frames == 0:
+            state["initial"] = returns
+        if at_task_end:
+            state["rows"][str(frames // frames_per_task - 1)] = returns
+        run_logger.log_scalars({f"eval/{k}": v for k, v in returns.items()}, step=frames)
+        log.info("frame %d eval %s", frames, {k: round(v, 1) for k, v in returns.items()})
+
+    if state["frames"] == 0 and state["initial"] is None:
+        evaluation_point(0)
+        state["next_eval"] = int(cfg.eval.interval_frames)
+
+    started = time.time()
+    for data in collector:
+        frames_in_batch = data.numel()
+        state["frames"] += frames_in_batch
+        frames = state["frames"]
+        flat = data.reshape(-1)
+        if not uses_mer(cfg.algo):
+            buffer.extend(flat)
+        logs = []
+        if frames >= int(cfg.optim.init_random_frames) and len(buffer) + frames_in_batch >= int(
+            cfg.optim.batch_size
+        ):
+            for _ in range(int(cfg.optim.updates_per_batch)):
+                if uses_mer(cfg.algo):
+                    # MER's "current batch": drawn from the newest data; memories from the reservoir.
+                    index = torch.randint(flat.shape[0], (int(cfg.optim.batch_size),))
+                    batch = flat[index]
+                else:
+                    batch = buffer.sample()
+                logs.append(updater.update(batch))
+                target_updater.step()
+        if uses_mer(cfg.algo):
+            buffer.extend(flat)  # after the meta-updates, as in Riemer et al. Algorithm 1
+        if agent.selector is not None:
+            agent.selector.step(frames_in_batch)
+        collector.update_policy_weights_()
+        progress.update(frames_in_batch)
+
+        scalars = {
+            "train/reward": data["next", "reward"].mean().item(),
+            "train/task": float(task_of(frames)),
+        }
+        scalars["train/mode"] = (
+            float(data["mode"].float().mean()) if "mode" in data.keys() else float("nan")
+        )
+        if logs:
+            for key in logs[0]:
+                scalars[f"train/{key}"] = (
+                    torch.stack([entry[key].float() for entry in logs]).mean().item()
+                )
+        if agent.selector is not None:
+            scalars["train/epsilon"] = float(agent.selector.eps)
+            scalars.update(
+                {
+                    f"train/{k}": v
+                    for k, v in option_log_dict(flat, int(cfg.model.num_options)).items()
+                }
+            )
+        for name, usage in moe_expert_usage(agent.networks["actor"]).items():
+            for gate, row in enumerate(usage):
+                scalars[f"experts/{name or 'moe'}/gate{gate}_max_share"] = float(row.max())
+        run_logger.log_scalars(scalars, step=frames)
+
+        if frames >= state["next_eval"] or frames % frames_per_task == 0:
+            evaluation_point(frames)
+            while state["next_eval"] <= frames:
+                state["next_eval"] += int(cfg.eval.interval_frames)
+        if frames >= state["next_ckpt"] or frames == total_frames:
+            save_checkpoint(
+                ckpt_path,
+                {
+                    "progress": state,
+                    "loss": agent.loss.state_dict(),
+                    "policy": agent.policy.state_dict(),
+                    "updater": updater.state_dict(),
+                    "buffer": buffer.state_dict(),
+                    "rng": get_rng_states(),
+                    "config": OmegaConf.to_container(cfg, resolve=True),
+                },
+            )
+            while state["next_ckpt"] <= frames:
+                state["next_ckpt"] += int(cfg.checkpoint.interval_frames)
+    collector.shutdown()
+    progress.close()
+
+    results = finish(cfg, run_dir, agent, buffer, state, run_logger, time.time() - started)
+    results.update(resume_info)
+    write_json(run_dir / "results.json", results)
+    run_logger.finish()
+    return results
+
+
+def finish(
+    cfg, run_dir: Path, agent, buffer, state, run_logger: RunLogger, wall_time: float
+) -> dict:
+    """Performance matrix, continual metrics, plots, summary table."""
+    tasks = [str(t) for t in cfg.env.tasks]
+    evaluations = [state["rows"][str(i)] for i in range(len(tasks))]
+    results = continual_results(
+        evaluations,
+        tasks,
+        curves=state["curves"],
+        initial=state["initial"],
+        frames_per_task=int(cfg.env.frames_per_task),
+        episode_steps=int(cfg.env.max_episode_steps),
+        frame_skip=int(cfg.env.frame_skip),
+        reference_paths=list(cfg.eval.reference_runs),
+    )
+    step = state["frames"]
+    matrix_png = plot_performance_matrix(
+        np.asarray(results["R"]), tasks, run_dir / "performance_matrix.png"
+    )
+    curves_png = plot_learning_curves(
+        {t: (np.asarray(c)[:, 0], np.asarray(c)[:, 1]) for t, c in state["curves"].items() if c},
+        run_dir / "learning_curves.png",
+        task_boundaries=[i * int(cfg.env.frames_per_task) for i in range(1, len(tasks))],
+        title=f"{cfg.algo}: evaluation return per task",
+    )
+    run_logger.log_image("plots/performance_matrix", matrix_png, step)
+    run_logger.log_image("plots/learning_curves", curves_png, step)
+    usage_png = None
+    if len(buffer) and is_option_algo(cfg.algo):
+        sample = buffer[: min(len(buffer), 2048)].clone()
+        sample["option"] = torch.arange(sample.shape[0]) % int(cfg.model.num_options)
+        with torch.no_grad():
+            agent.networks["actor"](sample)
+        usage_png = plot_expert_usage(
+            moe_expert_usage(agent.networks["actor"]),
+            run_dir / "expert_usage.png",
+            "expert usage per option",
+        )
+        if usage_png is not None:
+            run_logger.log_image("plots/expert_usage", usage_png, step)
+    metrics = results["metrics"]
+    run_logger.log_scalars(
+        {f"final/{k}": v for k, v in metrics.items() if v is not None}, step=step
+    )
+    table = summary_table(tasks, np.asarray(results["R"]), metrics)
+    print(
+        f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s\n{table}\n"
+    )
+    results.update(
+        {
+            "algo": cfg.algo,
+            "seed": int(cfg.seed),
+            "tasks": tasks,
+            "frames": step,
+            "wall_time_s": wall_time,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "plots": [str(p.name) for p in (matrix_png, curves_png, usage_png) if p is not None],
+            "wandb_id": state["wandb_id"],
+        }
+    )
+    return results
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="continual_soc")
+def main(cfg: DictConfig) -> None:
+    try:
+        validate_config(cfg)
+    except ConfigError as err:
+        # One line and exit code 2, like a command-line usage error.
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    train(cfg, Path(cfg.run_dir))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,254 @@
+"""Logging, checkpoints, plots and results for ``recipes/continual_soc.py``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import CSVLogger, WandbLogger
+
+logger = logging.getLogger(__name__)
+
+
+def wandb_offline(cfg: DictConfig) -> bool:
+    """Offline unless asked for online, or ``auto`` with an API key in the environment."""
+    if cfg.logger.mode == "online":
+        return False
+    if cfg.logger.mode == "offline":
+        return True
+    return not os.environ.get("WANDB_API_KEY") or os.environ.get("WANDB_MODE") in (
+        "offline",
+        "dryrun",
+        "disabled",
+    )
+
+
+class RunLogger:
+    """TorchRL's ``WandbLogger`` and ``CSVLogger`` side by side (either may be off).
+
+    Scalars go to both; images go to W&B (the PNG files stay in the run directory).
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, wandb_id: str | None = None) -> None:
+        self.loggers = []
+        self.wandb: WandbLogger | None = None
+        if cfg.logger.backend == "none":
+            return
+        self.loggers.append(CSVLogger(exp_name=cfg.logger.exp_name, log_dir=str(run_dir / "csv")))
+        if cfg.logger.backend == "wandb":
+            offline = wandb_offline(cfg)
+            if offline:
+                os.environ.setdefault("WANDB_MODE", "offline")
+            self.wandb = WandbLogger(
+                exp_name=cfg.logger.exp_name,
+                offline=offline,
+                save_dir=str(run_dir),
+                project=cfg.logger.project,
+                id=wandb_id,
+                config=OmegaConf.to_container(cfg, resolve=True),
+                log_env_packages=False,
+            )
+            self.loggers.append(self.wandb)
+
+    @property
+    def wandb_id(self) -> str | None:
+        return None if self.wandb is None else self.wandb.experiment.id
+
+    def log_scalars(self, values: dict[str, float], step: int) -> None:
+        clean = {
+            k: float(v) for k, v in values.items() if v is not None and math.isfinite(float(v))
+        }
+        for lg in self.loggers:
+            for name, value in clean.items():
+                lg.log_scalar(name, value, step=step)
+
+    def log_image(self, name: str, path: Path, step: int) -> None:
+        if self.wandb is not None:
+            import wandb
+
+            self.wandb.experiment.log({name: wandb.Image(str(path)), "images/step": step})
+
+    def log_video(self, name: str, video: torch.Tensor, step: int) -> None:
+        for lg in self.loggers:
+            try:
+                lg.log_video(name, video, step=step)
+            except Exception as err:  # video encoding needs optional packages (moviepy)
+                logger.warning("could not log video %s to %s: %s", name, type(lg).__name__, err)
+
+    def finish(self) -> None:
+        if self.wandb is not None:
+            self.wandb.experiment.finish()
+
+
+def buffer_fingerprint(buffer) -> str:
+    """SHA-256 of a replay buffer's stored tensors and its length (to compare buffers)."""
+    digest = hashlib.sha256()
+    digest.update(str(len(buffer)).encode())
+    if len(buffer):
+        data = buffer[:]
+        for key in sorted(data.keys(True, True), key=str):
+            digest.update(str(key).encode())
+            digest.update(data.get(key).contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return [_jsonable(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (np.floating, np.integer)):
+        return _jsonable(value.item())
+    return value
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write JSON atomically (a results file is never half-written)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(payload), indent=2, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def plot_expert_usage(usage: dict[str, torch.Tensor], path: Path, title: str) -> Path | None:
+    """Heatmaps of routing frequency per gate (option / component) for each MoE layer."""
+    if not usage:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(usage), figsize=(4 * len(usage), 3), squeeze=False)
+    for ax, (name, table) in zip(axes[0], usage.items()):
+        image = ax.imshow(table.cpu().numpy(), aspect="auto", vmin=0.0, cmap="viridis")
+        ax.set_xlabel("expert")
+        ax.set_ylabel("gate (option / component)")
+        ax.set_title(name or "moe", fontsize=8)
+        fig.colorbar(image, ax=ax)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def summary_table(tasks: list[str], R: np.ndarray, metrics: dict[str, Any]) -> str:
+    """A plain-text table: R (rows: after training on task i), then the continual metrics."""
+    width = max(12, max(len(t) for t in tasks) + 2)
+    lines = ["after \\ eval".ljust(width) + "".join(t.rjust(width) for t in tasks)]
+    for i, row in enumerate(R):
+        cells = "".join((f"{v:.1f}" if np.isfinite(v) else "-").rjust(width) for v in row)
+        lines.append(tasks[i].ljust(width) + cells)
+    lines.append("")
+    for name, value in metrics.items():
+        text = (
+            "n/a"
+            if value is None or (isinstance(value, float) and not math.isfinite(value))
+            else f"{value:.3f}"
+        )
+        lines.append(f"{name:<28}{text}")
+    return "\n".join(lines)
+
+
+def task_segment(
+    curve: list[list[float]], task_index: int, frames_per_task: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a task's curve during its own training, frames relative to its start."""
+    start, end = task_index * frames_per_task, (task_index + 1) * frames_per_task
+    points = np.asarray([p for p in curve if start <= p[0] <= end], dtype=np.float64).reshape(-1, 2)
+    return points[:, 0] - start, points[:, 1]
+
+
+def load_reference_curves(
+    paths: list[str], tasks: list[str]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Single-task from-scratch curves (their first task) from earlier runs' ``results.json``."""
+    reference = {}
+    for path in paths:
+        payload = json.loads(Path(path).read_text())
+        task = payload["tasks"][0]
+        frames, values = task_segment(
+            payload["curves"][task], 0, int(payload["config"]["env"]["frames_per_task"])
+        )
+        reference[task] = (frames, values)
+    missing = [t for t in tasks if t not in reference]
+    if paths and missing:
+        logger.warning("no reference run for %s: forward transfer leaves them out", missing)
+    return reference
+
+
+def continual_results(
+    evaluations: list[dict[str, float]],
+    tasks: list[str],
+    *,
+    curves: dict[str, list[list[float]]],
+    initial: dict[str, float] | None,
+    frames_per_task: int,
+    episode_steps: int,
+    frame_skip: int,
+    reference_paths: list[str] = (),
+) -> dict[str, Any]:
+    """R (raw and normalised by the dm_control return range) and the DESIGN.md §5 metrics.
+
+    * ``average_performance``: mean of the final row of the normalised R;
+    * ``forgetting``: mean over all but the last task of R[j, j] - R[T-1, j];
+    * ``forward_transfer``: Continual World's normalised form against reference single-task
+      runs (``eval.reference_runs``); ``None`` when no reference is given;
+    * ``forward_transfer_zero_shot``: GEM's FWT, mean of R[i-1, i] - R_init[i] (the next task's
+      return before training on it minus the untrained agent's), needs no reference.
+    """
+    from torchrl_options.evaluation import (
+        average_performance,
+        dm_control_return_range,
+        forgetting,
+        forward_transfer,
+        normalize_returns,
+        performance_matrix,
+    )
+
+    low, high = dm_control_return_range(episode_steps, frame_skip)
+    R_raw = performance_matrix(evaluations, tasks)
+    R = normalize_returns(R_raw, low, high)
+    metrics: dict[str, Any] = {
+        "average_performance": average_performance(R),
+        "forgetting": float(forgetting(R)),
+        "forward_transfer": None,
+        "forward_transfer_zero_shot": None,
+    }
+    if initial is not None and len(tasks) > 1:
+        b = normalize_returns(np.asarray([initial[t] for t in tasks]), low, high)
+        metrics["forward_transfer_zero_shot"] = float(
+            np.mean([R[i - 1, i] - b[i] for i in range(1, len(tasks))])
+        )
+    reference = load_reference_curves(list(reference_paths), tasks)
+    own, ref, steps = [], [], []
+    for i, task in enumerate(tasks):
+        if task not in reference:
+            continue
+        x, y = task_segment(curves[task], i, frames_per_task)
+        rx, ry = reference[task]
+        own.append(normalize_returns(y, low, high))
+        ref.append(normalize_returns(np.interp(x, rx, ry), low, high))
+        steps.append(x)
+    if own:
+        metrics["forward_transfer"] = float(forward_transfer(own, ref, steps=steps))
+    per_task_final = dict(zip(tasks, R_raw[-1].tolist()))
+    return {
+        "R": R.tolist(),
+        "R_raw": R_raw.tolist(),
+        "metrics": metrics,
+        "final_returns": per_task_final,
+        "curves": curves,
+    }

@@ -1,0 +1,423 @@
+"""Builders for ``recipes/continual_soc.py``: config checks, envs, agents, buffers, updaters.
+
+Split as in TorchRL's sota-implementations (``sac.py`` + ``utils.py``): the loop lives in the
+recipe, the construction of each part here. Reusable parts come from the package.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate
+
+from torchrl_options.data import ReservoirWriter
+from torchrl_options.envs import ContinualSchedule, make_hidden_mode_env, parse_modes
+from torchrl_options.modules import (
+    make_intra_option_critic,
+    make_modular_option_heads,
+    make_option_agent,
+    make_option_policy,
+)
+from torchrl_options.modules.option_selector import OptionSelector
+from torchrl_options.modules.option_state import make_option_primer
+from torchrl_options.objectives import MetaExperienceReplay, SoftOptionCriticLoss
+
+logger = logging.getLogger(__name__)
+
+ALGOS = ("sac", "sac_mer", "soc", "soc_moe", "soc_moe_mer")
+GATES = ("topk", "product_key", "softmax")
+SHARING = ("components", "options", "none")
+
+
+class ConfigError(ValueError):
+    """A bad recipe configuration; the recipe prints it on one line and exits with code 2."""
+
+
+def is_option_algo(algo: str) -> bool:
+    return algo.startswith("soc")
+
+
+def uses_mer(algo: str) -> bool:
+    return algo.endswith("_mer")
+
+
+def uses_moe(cfg: DictConfig) -> bool:
+    return "moe" in cfg.algo or bool(cfg.modular)
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Raise :class:`ConfigError` naming the first bad key and the accepted values."""
+
+    def positive_int(key: str, value: Any) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ConfigError(f"{key} must be a positive integer, got {value!r}")
+
+    if cfg.algo not in ALGOS:
+        raise ConfigError(f"unknown algo {cfg.algo!r}; accepted: {', '.join(ALGOS)}")
+    if cfg.modular and not is_option_algo(cfg.algo):
+        raise ConfigError(
+            f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
+        )
+    tasks = list(cfg.env.tasks)
+    if not tasks:
+        raise ConfigError("env.tasks must list at least one task, e.g. [cartpole-balance]")
+    try:
+        parse_modes(tasks)
+    except (ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"env.tasks: {err}") from None
+    if len(set(map(str, tasks))) != len(tasks):
+        raise ConfigError(
+            f"env.tasks must not repeat a task (one pass, never revisited), got {tasks}"
+        )
+    for key, value in (
+        ("env.frames_per_task", cfg.env.frames_per_task),
+        ("env.frame_skip", cfg.env.frame_skip),
+        ("env.max_episode_steps", cfg.env.max_episode_steps),
+        ("collector.frames_per_batch", cfg.collector.frames_per_batch),
+        ("collector.num_workers", cfg.collector.num_workers),
+        ("optim.batch_size", cfg.optim.batch_size),
+        ("optim.buffer_size", cfg.optim.buffer_size),
+        ("eval.interval_frames", cfg.eval.interval_frames),
+        ("eval.episodes", cfg.eval.episodes),
+        ("checkpoint.interval_frames", cfg.checkpoint.interval_frames),
+        ("model.hidden", cfg.model.hidden),
+        ("model.num_options", cfg.model.num_options),
+    ):
+        positive_int(key, value)
+    workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch
+    if cfg.env.frames_per_task % (per_batch) or per_batch % workers:
+        raise ConfigError(
+            f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
+            f"{per_batch}, itself a multiple of collector.num_workers={workers}"
+        )
+    if cfg.optim.updates_per_batch < 0:
+        raise ConfigError(
+            f"optim.updates_per_batch must be >= 0, got {cfg.optim.updates_per_batch}"
+        )
+    if uses_moe(cfg):
+        positive_int("model.num_experts", cfg.model.num_experts)
+        if cfg.model.gate != "softmax" and not 1 <= cfg.model.top_k <= cfg.model.num_experts:
+            raise ConfigError(
+                f"model.top_k must be in [1, model.num_experts={cfg.model.num_experts}], got {cfg.model.top_k}"
+            )
+        if cfg.model.gate not in GATES:
+            raise ConfigError(
+                f"model.gate must be one of {', '.join(GATES)}, got {cfg.model.gate!r}"
+            )
+    if cfg.modular and cfg.model.sharing not in SHARING:
+        raise ConfigError(
+            f"model.sharing must be one of {', '.join(SHARING)}, got {cfg.model.sharing!r}"
+        )
+    if cfg.collector.backend not in ("local", "ray", "distributed"):
+        raise ConfigError(
+            f"collector.backend must be local, ray or distributed, got {cfg.collector.backend!r}"
+        )
+    if cfg.logger.backend not in ("wandb", "csv", "none"):
+        raise ConfigError(f"logger.backend must be wandb, csv or none, got {cfg.logger.backend!r}")
+    if cfg.logger.mode not in ("auto", "online", "offline"):
+        raise ConfigError(f"logger.mode must be auto, online or offline, got {cfg.logger.mode!r}")
+    if uses_mer(cfg.algo):
+        positive_int("mer.num_batches", cfg.mer.num_batches)
+        positive_int("mer.batches_per_step", cfg.mer.batches_per_step)
+        positive_int("mer.memory_size", cfg.mer.memory_size)
+        for key in ("within_batch_beta", "across_batch_gamma"):
+            if not 0.0 < cfg.mer[key] <= 1.0:
+                raise ConfigError(f"mer.{key} must be in (0, 1], got {cfg.mer[key]}")
+        if cfg.mer.meta_optimizer not in ("adam", "none"):
+            raise ConfigError(
+                f"mer.meta_optimizer must be adam or none, got {cfg.mer.meta_optimizer!r}"
+            )
+    if not 0.0 <= cfg.exploration.eps_end <= cfg.exploration.eps_init <= 1.0:
+        raise ConfigError(
+            "exploration: need 0 <= eps_end <= eps_init <= 1, got "
+            f"eps_init={cfg.exploration.eps_init}, eps_end={cfg.exploration.eps_end}"
+        )
+
+
+def make_env(
+    cfg: DictConfig,
+    *,
+    seed: int,
+    schedule: bool = False,
+    num_workers: int = 1,
+    start_frames: int = 0,
+):
+    """One env of the run (one collector worker), on the continual schedule when asked.
+
+    With ``num_workers`` collector workers each worker's schedule holds
+    ``frames_per_task / num_workers`` frames per task, and ``start_frames`` (all workers
+    together, e.g. when resuming) are skipped. Option algos get the option-state primer
+    (DESIGN.md §3) appended.
+    """
+    tasks = list(cfg.env.tasks)
+    stages = None
+    if schedule:
+        per_worker = int(cfg.env.frames_per_task) // num_workers
+        stages = ContinualSchedule([(task, per_worker) for task in tasks])
+        stages.advance(start_frames // num_workers)
+    env = make_hidden_mode_env(
+        tasks,
+        schedule=stages,
+        observable_mode=bool(cfg.env.observable_mode),
+        max_episode_steps=int(cfg.env.max_episode_steps),
+        frame_skip=int(cfg.env.frame_skip),
+        seed=seed,
+        device=cfg.device,
+    )
+    if is_option_algo(cfg.algo):
+        env.append_transform(make_option_primer(int(cfg.model.num_options)))
+    return env
+
+
+@dataclasses.dataclass
+class Agent:
+    """What the loop needs from an agent, whatever the algo."""
+
+    policy: nn.Module  # collector policy (exploration)
+    loss: LossModule
+    selector: OptionSelector | None  # epsilon schedule of the policy over options
+    networks: dict[str, nn.Module]  # for expert-usage logging
+
+
+def _sac_actor(obs_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
+    action_dim = action_spec.shape[-1]
+    net = nn.Sequential(
+        MLP(
+            in_features=obs_dim,
+            out_features=2 * action_dim,
+            num_cells=[hidden, hidden],
+            activation_class=nn.ReLU,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
+    )
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=True,
+    )
+
+
+def _sac_qvalue(obs_dim: int, action_dim: int, hidden: int) -> TensorDictModule:
+    net = MLP(
+        in_features=obs_dim + action_dim,
+        out_features=1,
+        num_cells=[hidden, hidden],
+        activation_class=nn.ReLU,
+    )
+    return TensorDictModule(net, in_keys=["observation", "action"], out_keys=["state_action_value"])
+
+
+def make_agent(cfg: DictConfig, env) -> Agent:
+    """Networks and loss for ``cfg.algo`` (see the recipe's docstring for the algos)."""
+    obs_spec = env.observation_spec["observation"]
+    obs_dim = obs_spec.shape[-1]
+    action_spec = env.full_action_spec_unbatched["action"]
+    hidden = int(cfg.model.hidden)
+    if not is_option_algo(cfg.algo):
+        actor = _sac_actor(obs_dim, action_spec, hidden)
+        qvalue = _sac_qvalue(obs_dim, action_spec.shape[-1], hidden)
+        loss = SACLoss(
+            actor,
+            qvalue,
+            num_qvalue_nets=2,
+            loss_function="l2",
+            alpha_init=float(cfg.loss.alpha_init),
+            fixed_alpha=bool(cfg.loss.fixed_alpha),
+            action_spec=action_spec,
+        )
+        loss.make_value_estimator(gamma=float(cfg.loss.gamma))
+        return Agent(policy=actor, loss=loss, selector=None, networks={"actor": actor})
+
+    num_options = int(cfg.model.num_options)
+    exploration = cfg.exploration
+    selector_kwargs = {
+        "eps_init": float(exploration.eps_init),
+        "eps_end": float(exploration.eps_end),
+        "annealing_num_steps": int(exploration.annealing_frames),
+    }
+    moe = {
+        "num_experts": int(cfg.model.num_experts),
+        "k": None if cfg.model.gate == "softmax" else int(cfg.model.top_k),
+    }
+    if cfg.modular:
+        heads = make_modular_option_heads(
+            obs_spec,
+            action_spec,
+            num_options,
+            sharing=cfg.model.sharing,
+            num_cells=hidden,
+            expert_hidden=int(cfg.model.expert_hidden),
+            **moe,
+        )
+        actor, termination, option_value = heads.actor, heads.termination, heads.option_value_critic
+        intra = make_intra_option_critic(obs_spec, action_spec, num_options, num_cells=hidden)
+        selector = OptionSelector(num_options, **selector_kwargs)
+        policy = make_option_policy(actor, termination, option_value, selector, env=env)
+    else:
+        agent = make_option_agent(
+            obs_spec,
+            action_spec,
+            num_options,
+            actor_backbone="moe" if "moe" in cfg.algo else "per_option",
+            num_cells=hidden,
+            env=env,
+            **moe,
+            **selector_kwargs,
+        )
+        actor, termination, option_value = agent.actor, agent.termination, agent.option_value_critic
+        intra, selector, policy = agent.intra_option_critic, agent.selector, agent.policy
+    loss = SoftOptionCriticLoss(
+        actor,
+        intra,
+        option_value,
+        termination,
+        num_options=num_options,
+        epsilon=selector,
+        termination_reg=float(cfg.loss.termination_reg),
+        alpha_init=float(cfg.loss.alpha_init),
+        fixed_alpha=bool(cfg.loss.fixed_alpha),
+        action_spec=action_spec,
+        balancing_coef=float(cfg.loss.balancing_coef),
+    )
+    loss.make_value_estimator(gamma=float(cfg.loss.gamma))
+    networks = {"actor": actor, "termination": termination, "option_value": option_value}
+    return Agent(policy=policy, loss=loss, selector=selector, networks=networks)
+
+
+def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """Reservoir memory for MER algos (uniform over everything seen), FIFO otherwise."""
+    if uses_mer(cfg.algo):
+        return TensorDictReplayBuffer(
+            storage=LazyTensorStorage(int(cfg.mer.memory_size)),
+            writer=ReservoirWriter(seed=int(cfg.seed)),
+            sampler=RandomSampler(),
+            batch_size=int(cfg.optim.batch_size),
+        )
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(int(cfg.optim.buffer_size)),
+        sampler=RandomSampler(),
+        batch_size=int(cfg.optim.batch_size),
+    )
+
+
+class PlainUpdater:
+    """One Adam step on the summed ``loss_*`` entries (the non-MER algos)."""
+
+    def __init__(self, loss: LossModule, lr: float, max_grad_norm: float) -> None:
+        self.loss = loss
+        self.params = [p for p in loss.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        self.max_grad_norm = max_grad_norm
+
+    def update(self, batch) -> dict[str, torch.Tensor]:
+        out = self.loss(batch)
+        total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm)
+        self.optimizer.step()
+        logs = {key: value.detach() for key, value in out.items() if value.numel() == 1}
+        logs["grad_norm"] = grad_norm.detach()
+        return logs
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+class MERUpdater:
+    """Meta-Experience Replay updates: the current batch plus reservoir memories."""
+
+    def __init__(self, loss: LossModule, buffer: TensorDictReplayBuffer, cfg: DictConfig) -> None:
+        mer_cfg = cfg.mer
+        self.mer = MetaExperienceReplay(
+            loss,
+            buffer,
+            inner_lr=float(mer_cfg.inner_lr),
+            within_batch_meta_lr=float(mer_cfg.within_batch_beta),
+            across_batch_meta_lr=float(mer_cfg.across_batch_gamma),
+            num_inner_batches=int(mer_cfg.num_batches),
+            inner_batch_steps=int(mer_cfg.batches_per_step),
+            memory_batch_size=int(cfg.optim.batch_size),
+            max_grad_norm=float(cfg.optim.max_grad_norm),
+            extend_buffer=False,  # the loop writes each collected batch once, after its updates
+            generator=torch.Generator().manual_seed(int(cfg.seed)),
+        )
+        self.optimizer = None
+        if mer_cfg.meta_optimizer == "adam":
+            self.optimizer = torch.optim.Adam(self.mer.params, lr=float(cfg.optim.lr))
+            self.mer.meta_optimizer = self.optimizer
+
+    def update(self, batch) -> dict[str, torch.Tensor]:
+        out = self.mer.update(batch)
+        return {key: value.detach() for key, value in out.items() if value.numel() == 1}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict() if self.optimizer is not None else {}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+
+
+def make_updater(cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer):
+    if uses_mer(cfg.algo):
+        return MERUpdater(loss, buffer, cfg)
+    return PlainUpdater(loss, float(cfg.optim.lr), float(cfg.optim.max_grad_norm))
+
+
+def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate:
+    return SoftUpdate(loss, tau=float(cfg.loss.tau))
+
+
+def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, total_frames: int):
+    """A TorchRL collector over the remaining frames of the continual schedule.
+
+    ``collector.num_workers == 1``: a ``Collector``; more: a ``MultiSyncCollector`` with one
+    process per worker (each worker holds ``1/num_workers`` of every task's frames).
+    ``collector.backend=ray`` / ``distributed`` use TorchRL's ``RayCollector`` /
+    ``DistributedDataCollector`` (those need ``ray`` / a torch.distributed launcher; see the README).
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    workers = int(cfg.collector.num_workers)
+    remaining = total_frames - start_frames
+    frames_per_batch = int(cfg.collector.frames_per_batch)
+    factories = [
+        functools.partial(
+            make_env,
+            cfg,
+            seed=int(cfg.seed) + 1 + worker + start_frames,
+            schedule=True,
+            num_workers=workers,
+            start_frames=start_frames,
+        )  # fmt: skip
+        for worker in range(workers)
+    ]
+    common = {"frames_per_batch": frames_per_batch, "total_frames": remaining}
+    if cfg.collector.backend == "ray":
+        from torchrl.collectors.distributed import RayCollector
+
+        return RayCollector(factories, policy, num_collectors=workers, **common)
+    if cfg.collector.backend == "distributed":
+        from torchrl.collectors.distributed import DistributedDataCollector
+
+        return DistributedDataCollector(factories, policy, launcher="submitit_delayed", **common)
+    if workers == 1:
+        return Collector(factories[0](), policy, **common)
+    return MultiSyncCollector(factories, policy, **common)

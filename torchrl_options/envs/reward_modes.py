@@ -1,0 +1,113 @@
+"""Reward modes: rewards computed from a dm_control physics, in dm_control's own style.
+
+A reward mode (paper §2: the HM-MDP modes may differ in the reward function R) keeps a
+task's dynamics and initial states and replaces its reward, e.g. cheetah running backward.
+Rewards use ``dm_control.utils.rewards.tolerance`` so that they stay in [0, 1] per physics
+step like the suite's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from dm_control.utils import rewards
+
+__all__ = ["REWARD_MODES", "RewardMode"]
+
+
+@dataclass(frozen=True)
+class RewardMode:
+    """A reward function over a dm_control physics, applied on top of ``base_task``.
+
+    Args:
+        base_task (str): the dm_control task whose initial states and termination are used.
+        function (Callable[[Physics], float]): reward of the current physics state, in [0, 1].
+        description (str): one line for humans.
+    """
+
+    base_task: str
+    function: Callable[[Any], float]
+    description: str
+
+
+def _cheetah_run_backward(physics: Any) -> float:
+    # cheetah.Cheetah.get_reward with the speed negated (_RUN_SPEED = 10).
+    return float(
+        rewards.tolerance(
+            -physics.speed(),
+            bounds=(10.0, float("inf")),
+            margin=10.0,
+            value_at_margin=0,
+            sigmoid="linear",
+        )
+    )
+
+
+def _walker_backward(move_speed: float) -> Callable[[Any], float]:
+    # walker.PlanarWalker.get_reward with the horizontal velocity negated.
+    def reward(physics: Any) -> float:
+        standing = rewards.tolerance(
+            physics.torso_height(), bounds=(1.2, float("inf")), margin=1.2 / 2
+        )
+        upright = (1 + physics.torso_upright()) / 2
+        stand_reward = (3 * standing + upright) / 4
+        move_reward = rewards.tolerance(
+            -physics.horizontal_velocity(),
+            bounds=(move_speed, float("inf")),
+            margin=move_speed / 2,
+            value_at_margin=0.5,
+            sigmoid="linear",
+        )
+        return float(stand_reward * (5 * move_reward + 1) / 6)
+
+    return reward
+
+
+def _hopper_hop_backward(physics: Any) -> float:
+    # hopper.Hopper.get_reward (hopping) with the speed negated (_HOP_SPEED = 2).
+    standing = rewards.tolerance(physics.height(), (0.6, 2))
+    hopping = rewards.tolerance(
+        -physics.speed(),
+        bounds=(2.0, float("inf")),
+        margin=1.0,
+        value_at_margin=0.5,
+        sigmoid="linear",
+    )
+    return float(standing * hopping)
+
+
+def _cartpole_offset(target_position: float) -> Callable[[Any], float]:
+    # cartpole.Balance._get_reward (smooth) with the cart centred on ``target_position``.
+    def reward(physics: Any) -> float:
+        upright = (physics.pole_angle_cosine() + 1) / 2
+        centered = (1 + rewards.tolerance(physics.cart_position() - target_position, margin=2)) / 2
+        small_control = rewards.tolerance(
+            physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic"
+        )[0]
+        small_control = (4 + small_control) / 5
+        small_velocity = rewards.tolerance(physics.angular_vel(), margin=5).min()
+        small_velocity = (1 + small_velocity) / 2
+        return float(upright.mean() * small_control * small_velocity * centered)
+
+    return reward
+
+
+#: ``{domain: {reward_mode_name: RewardMode}}``; a string ``"domain-name"`` selects one.
+REWARD_MODES: dict[str, dict[str, RewardMode]] = {
+    "cheetah": {
+        "run_backward": RewardMode("run", _cheetah_run_backward, "run in -x at >= 10 m/s"),
+    },
+    "walker": {
+        "walk_backward": RewardMode("walk", _walker_backward(1.0), "stand and walk in -x"),
+        "run_backward": RewardMode("run", _walker_backward(8.0), "stand and run in -x"),
+    },
+    "hopper": {
+        "hop_backward": RewardMode("hop", _hopper_hop_backward, "hop in -x at >= 2 m/s"),
+    },
+    "cartpole": {
+        "balance_left": RewardMode("balance", _cartpole_offset(-1.0), "balance at x = -1"),
+        "swingup_left": RewardMode("swingup", _cartpole_offset(-1.0), "swing up at x = -1"),
+    },
+}
