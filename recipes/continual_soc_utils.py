@@ -251,6 +251,7 @@ def make_agent(cfg: DictConfig, env) -> Agent:
     moe = {
         "num_experts": int(cfg.model.num_experts),
         "k": None if cfg.model.gate == "softmax" else int(cfg.model.top_k),
+        "moe_kwargs": {"gate": str(cfg.model.gate)},
     }
     if cfg.modular:
         heads = make_modular_option_heads(

@@ -22,7 +22,7 @@ model:
   num_options: 2
   num_experts: 16        # MoE experts shared across options (soc_moe*)
   top_k: 2
-  expert_hidden: 64
+  expert_hidden: 64      # modular variant: width inside each expert (plain soc_moe: model.hidden)
   gate: topk             # topk | product_key (thousands of experts) | softmax
   sharing: components    # modular only: components | options | none
 

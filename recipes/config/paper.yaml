@@ -1,0 +1,44 @@
+# The paper's setting: locomotion tasks whose hidden mode changes the reward direction, with
+# many experts, long budgets. Meant for a GPU machine or a cluster (hydra multirun + submitit).
+#   python recipes/continual_soc.py --config-name paper device=cuda
+defaults:
+  - continual_soc
+  - _self_
+
+env:
+  tasks: [walker-walk, walker-walk_backward, walker-run, walker-run_backward]
+  frames_per_task: 500000
+  frame_skip: 2
+  max_episode_steps: 500
+
+model:
+  hidden: 256
+  num_options: 4
+  num_experts: 1024
+  top_k: 2
+  expert_hidden: 64
+  gate: product_key
+
+optim:
+  batch_size: 512
+  updates_per_batch: 500
+  buffer_size: 1000000
+
+mer:
+  memory_size: 1000000
+  batches_per_step: 5
+  num_batches: 2
+
+exploration:
+  annealing_frames: 200000
+
+collector:
+  frames_per_batch: 1000
+  num_workers: 4
+
+eval:
+  interval_frames: 50000
+  episodes: 5
+
+checkpoint:
+  interval_frames: 50000
