@@ -44,6 +44,7 @@ from continual_soc_io import (
     buffer_fingerprint,
     continual_results,
     plot_expert_usage,
+    record_episode_video,
     summary_table,
     write_json,
 )
@@ -241,7 +242,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     collector.shutdown()
     progress.close()
 
-    results = finish(cfg, run_dir, agent, buffer, state, run_logger, time.time() - started)
+    results = finish(
+        cfg, run_dir, agent, eval_env, buffer, state, run_logger, time.time() - started
+    )
     results.update(resume_info)
     write_json(run_dir / "results.json", results)
     run_logger.finish()
@@ -249,7 +252,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
 
 def finish(
-    cfg, run_dir: Path, agent, buffer, state, run_logger: RunLogger, wall_time: float
+    cfg, run_dir: Path, agent, eval_env, buffer, state, run_logger: RunLogger, wall_time: float
 ) -> dict:
     """Performance matrix, continual metrics, plots, summary table."""
     tasks = [str(t) for t in cfg.env.tasks]
@@ -289,6 +292,16 @@ def finish(
         )
         if usage_png is not None:
             run_logger.log_image("plots/expert_usage", usage_png, step)
+    if cfg.eval.video:
+        for task in tasks:
+            try:
+                video = record_episode_video(
+                    agent.policy, eval_env, task, int(cfg.env.max_episode_steps)
+                )
+            except Exception as err:  # no offscreen GL context on this machine
+                log.warning("eval video for %s skipped: %s", task, err)
+                continue
+            run_logger.log_video(f"video/{task}", video, step)
     metrics = results["metrics"]
     run_logger.log_scalars(
         {f"final/{k}": v for k, v in metrics.items() if v is not None}, step=step

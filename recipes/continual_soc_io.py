@@ -252,3 +252,30 @@ def continual_results(
         "final_returns": per_task_final,
         "curves": curves,
     }
+
+
+def record_episode_video(
+    policy, eval_env, task: str, max_steps: int, size: int = 96
+) -> torch.Tensor:
+    """One deterministic episode on ``task``, rendered offscreen: ``[1, T, 3, H, W]`` uint8.
+
+    Rendering uses MuJoCo's offscreen context (``MUJOCO_GL=egl`` on a headless machine).
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_options.envs.access import unwrap_env
+
+    base = unwrap_env(eval_env)
+    frames: list[torch.Tensor] = []
+
+    def capture(env, td) -> None:
+        pixels = base._env.physics.render(height=size, width=size, camera_id=0)
+        frames.append(torch.from_numpy(pixels.copy()))
+
+    eval_env.fix_mode(task)
+    try:
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            eval_env.rollout(max_steps, policy, callback=capture, break_when_any_done=True)
+    finally:
+        eval_env.fix_mode(None)
+    return torch.stack(frames).permute(0, 3, 1, 2).unsqueeze(0)

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 import pytest
 
 from torchrl_options.checkpoint import load_checkpoint
@@ -208,3 +209,22 @@ def test_two_local_collector_workers(recipe, tmp_path):
     results = recipe.train(cfg, run_dir)
     assert results["frames"] == 200
     assert np.isfinite(np.asarray(results["R"], dtype=float)).all()
+
+
+def test_eval_videos_are_rendered_offscreen_and_logged(recipe, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = _compose(
+        [
+            "algo=sac",
+            f"run_dir={run_dir}",
+            *TINY,
+            "env.tasks=[cartpole-balance]",
+            "eval.video=true",
+            "logger.backend=csv",
+        ]
+    )
+    recipe.train(cfg, run_dir)
+    (video_file,) = (run_dir / "csv").rglob("videos/video/cartpole-balance_*.pt")
+    video = torch.load(video_file, weights_only=True)
+    assert video.dtype == torch.uint8 and video.shape[0] == 1 and video.shape[2] == 3
+    assert video.shape[1] > 1 and video.float().std() > 0  # real frames, not a blank image
