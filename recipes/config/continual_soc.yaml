@@ -12,13 +12,13 @@ resume: false            # continue the run in run_dir from its last checkpoint
 
 env:
   tasks: [cartpole-balance, cartpole-balance_sparse, cartpole-swingup]   # one pass, in order
-  frames_per_task: 12000 # agent steps per task
-  frame_skip: 2          # action repeat
-  max_episode_steps: 500 # agent steps (1000 physics steps / frame_skip)
+  frames_per_task: 8000  # agent steps per task
+  frame_skip: 4          # action repeat
+  max_episode_steps: 250 # agent steps (1000 physics steps / frame_skip)
   observable_mode: false # oracle baseline: append the mode one-hot to the observation
 
 model:
-  hidden: 256            # width of the dense layers (2 layers) of actors and critics
+  hidden: 128            # width of the dense layers of actors and critics (and of MoE experts)
   num_options: 2
   num_experts: 16        # MoE experts shared across options (soc_moe*)
   top_k: 2
@@ -35,9 +35,9 @@ loss:
   balancing_coef: 0.01   # MoE importance + load loss weight
 
 optim:
-  lr: 3.0e-4
-  batch_size: 256
-  updates_per_batch: 64  # gradient updates per collected batch
+  lr: 1.0e-3
+  batch_size: 128
+  updates_per_batch: 125 # updates per collected batch (0.5 per frame)
   init_random_frames: 1000
   buffer_size: 100000
   max_grad_norm: 10.0
@@ -45,10 +45,10 @@ optim:
 exploration:             # epsilon of the epsilon-greedy policy over options
   eps_init: 0.5
   eps_end: 0.05
-  annealing_frames: 10000
+  annealing_frames: 8000
 
 mer:                     # Meta-Experience Replay (sac_mer, soc_moe_mer)
-  inner_lr: 3.0e-4       # alpha: plain SGD inner steps
+  inner_lr: 1.0e-3       # alpha: plain SGD inner steps
   within_batch_beta: 1.0 # beta: within-batch Reptile rate
   across_batch_gamma: 0.3 # gamma: across-batch Reptile rate
   num_batches: 1         # s
@@ -62,7 +62,7 @@ collector:
   backend: local         # local | ray | distributed (TorchRL distributed collectors)
 
 eval:
-  interval_frames: 6000  # evaluate every task seen so far and the next one
+  interval_frames: 2000  # evaluate every task seen so far and the next one
   episodes: 2
   video: false           # eval videos (MUJOCO_GL=egl)
   reference_runs: []     # results.json of single-task runs from scratch, for forward transfer
@@ -74,7 +74,7 @@ logger:
   exp_name: continual_soc
 
 checkpoint:
-  interval_frames: 6000
+  interval_frames: 4000
 
 hydra:
   run:
