@@ -192,7 +192,7 @@ def test_vmap_runs_and_records_nothing():
     torch.testing.assert_close(y, torch.stack([moe(x[i]) for i in range(3)]))
     fresh = MixtureOfExperts(4, 2, 8, k=2, noisy_gating=False).eval()
     torch.vmap(fresh)(x)
-    assert fresh._last_usage is None
+    assert fresh._last_routing is None and fresh.expert_usage().sum() == 0
 
 
 @pytest.mark.parametrize(

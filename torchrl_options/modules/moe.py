@@ -165,6 +165,7 @@ class MixtureOfExperts(nn.Module):
         self.gate.to(device=device, dtype=dtype)
         self._last_balancing_loss: torch.Tensor | None = None
         self._last_usage: torch.Tensor | None = None
+        self._last_routing: tuple | None = None
 
     def _check_inputs(
         self, x: torch.Tensor, gate_index: torch.Tensor | None, gate_input: torch.Tensor | None
@@ -240,26 +241,12 @@ class MixtureOfExperts(nn.Module):
         return out.reshape(*batch_shape, self.out_features)
 
     def _record(self, routing: GateOutput, gate_index: torch.Tensor) -> None:
+        # Keep references only: the usage table is built when asked for (expert_usage), so
+        # collection pays nothing for statistics nobody reads.
         self._last_balancing_loss = routing.balancing_loss
-        with torch.no_grad():
-            counts = torch.zeros(self.num_gates, device=gate_index.device).index_add_(
-                0, gate_index, torch.ones_like(gate_index, dtype=torch.float32)
-            )
-            usage = torch.zeros(self.num_gates * self.num_experts, device=gate_index.device)
-            if routing.indices is None:
-                flat = gate_index.unsqueeze(-1) * self.num_experts + torch.arange(
-                    self.num_experts, device=gate_index.device
-                )
-                usage.index_add_(0, flat.reshape(-1), routing.weights.detach().float().reshape(-1))
-            else:
-                flat = gate_index.unsqueeze(-1) * self.num_experts + routing.indices
-                usage.index_add_(
-                    0, flat.reshape(-1), torch.ones(flat.numel(), device=gate_index.device)
-                )
-                counts = counts * self.k  # fractions of the k routing slots of each gate
-            self._last_usage = usage.view(self.num_gates, self.num_experts) / counts.clamp_min(
-                1.0
-            ).unsqueeze(-1)
+        indices = None if routing.indices is None else routing.indices.detach()
+        self._last_routing = (indices, routing.weights.detach(), gate_index.detach())
+        self._last_usage = None
 
     def balancing_loss(self) -> torch.Tensor:
         """Importance + load balancing loss of the last forward (a zero tensor if none yet)."""
@@ -270,9 +257,29 @@ class MixtureOfExperts(nn.Module):
     def expert_usage(self) -> torch.Tensor:
         """``[num_gates, num_experts]``: share of each gate's routing slots given to each expert
         in the last batch (rows of gates that saw samples sum to one)."""
+        if self._last_usage is None and self._last_routing is not None:
+            self._last_usage = self._usage_table(*self._last_routing)
         if self._last_usage is None:
             return torch.zeros(self.num_gates, self.num_experts)
         return self._last_usage
+
+    @torch.no_grad()
+    def _usage_table(self, indices, weights, gate_index) -> torch.Tensor:
+        device = gate_index.device
+        counts = torch.zeros(self.num_gates, device=device).index_add_(
+            0, gate_index, torch.ones_like(gate_index, dtype=torch.float32)
+        )
+        usage = torch.zeros(self.num_gates * self.num_experts, device=device)
+        if indices is None:  # dense gate: mean gate value
+            flat = gate_index.unsqueeze(-1) * self.num_experts + torch.arange(
+                self.num_experts, device=device
+            )
+            usage.index_add_(0, flat.reshape(-1), weights.float().reshape(-1))
+        else:  # sparse gate: share of the k routing slots
+            flat = gate_index.unsqueeze(-1) * self.num_experts + indices
+            usage.index_add_(0, flat.reshape(-1), torch.ones(flat.numel(), device=device))
+            counts = counts * self.k
+        return usage.view(self.num_gates, self.num_experts) / counts.clamp_min(1.0).unsqueeze(-1)
 
     def extra_repr(self) -> str:
         return f"gate={self.gate_kind!r}, k={self.k}, num_gates={self.num_gates}, dispatch={self.dispatch!r}"
