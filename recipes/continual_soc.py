@@ -306,7 +306,7 @@ def finish(
     run_logger.log_scalars(
         {f"final/{k}": v for k, v in metrics.items() if v is not None}, step=step
     )
-    table = summary_table(tasks, np.asarray(results["R"]), metrics)
+    table = summary_table(tasks, np.asarray(results["R_raw"]), metrics)
     print(
         f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s\n{table}\n"
     )

@@ -135,6 +135,8 @@ def plot_expert_usage(usage: dict[str, torch.Tensor], path: Path, title: str) ->
         image = ax.imshow(table.cpu().numpy(), aspect="auto", vmin=0.0, cmap="viridis")
         ax.set_xlabel("expert")
         ax.set_ylabel("gate (option / component)")
+        ax.set_yticks(range(table.shape[0]))
+        ax.set_xticks(range(0, table.shape[1], max(1, table.shape[1] // 8)))
         ax.set_title(name or "moe", fontsize=8)
         fig.colorbar(image, ax=ax)
     fig.suptitle(title)
@@ -145,11 +147,12 @@ def plot_expert_usage(usage: dict[str, torch.Tensor], path: Path, title: str) ->
 
 
 def summary_table(tasks: list[str], R: np.ndarray, metrics: dict[str, Any]) -> str:
-    """A plain-text table: R (rows: after training on task i), then the continual metrics."""
+    """A plain-text table: returns R[i, j] (row: after training on task i), then the metrics
+    (computed on R normalised by the return range)."""
     width = max(12, max(len(t) for t in tasks) + 2)
     lines = ["after \\ eval".ljust(width) + "".join(t.rjust(width) for t in tasks)]
     for i, row in enumerate(R):
-        cells = "".join((f"{v:.1f}" if np.isfinite(v) else "-").rjust(width) for v in row)
+        cells = "".join((f"{v:.0f}" if np.isfinite(v) else "-").rjust(width) for v in row)
         lines.append(tasks[i].ljust(width) + cells)
     lines.append("")
     for name, value in metrics.items():
