@@ -20,4 +20,6 @@ def test_ci_runs_the_readme_test_command():
     assert "<!-- test-command -->" in ci
     command = re.search(r"<!-- test-command -->\n```bash\n(.*?)\n```", README, re.S).group(1)
     assert "pip install torch==2.13.0" in command and "pytest" in command
-    assert re.search(r"<!-- recipe-command -->\n```bash\n.*python recipes/continual_soc.py\n```", README)
+    assert re.search(
+        r"<!-- recipe-command -->\n```bash\n.*python recipes/continual_soc.py\n```", README
+    )

@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 import pytest
+import torch
 
 from torchrl_options.checkpoint import load_checkpoint
 from torchrl_options.wandb_offline import find_offline_runs, read_offline_history

@@ -1,0 +1,6 @@
+"""Loss modules and updaters: Soft Option-Critic (paper eqs. 14-17) and Meta-Experience Replay."""
+
+from torchrl_options.objectives.mer import MetaExperienceReplay
+from torchrl_options.objectives.soc_loss import SoftOptionCriticLoss
+
+__all__ = ["MetaExperienceReplay", "SoftOptionCriticLoss"]

@@ -1,0 +1,548 @@
+"""Soft Option-Critic loss: a TorchRL ``LossModule`` for SOC with double Q at both levels.
+
+Paper §3 (eqs. 14-17) and appendix 7.1 of *Sharing Skills in Continual Learning*; the exact
+targets are in DESIGN.md §4. Modelled on :class:`torchrl.objectives.SACLoss`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.data.tensor_specs import TensorSpec
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+
+from torchrl_options.modules import moe_balancing_loss
+from torchrl_options.objectives._functional import cache_values as _cache_values
+from torchrl_options.objectives._functional import (
+    module_is_random,
+    rsample_with_log_prob,
+    vmap_module,
+)
+from torchrl_options.objectives._soc_setup import (
+    bind_first_member,
+    check_arguments,
+    init_first_member,
+    parse_epsilon,
+    resolve_target_entropy,
+)
+from torchrl_options.objectives._soc_terms import (
+    critic_regression,
+    intra_option_bootstrap,
+    pick_option,
+    termination_objective,
+)
+
+__all__ = ["SoftOptionCriticLoss"]
+
+_LOSSES = ("loss_intra_qvalue", "loss_inter_qvalue", "loss_actor", "loss_termination", "loss_alpha")
+_DIAGNOSTICS = ("alpha", "entropy", "epsilon", "termination_prob_mean", "option_value_mean")
+_OUT_KEYS = (
+    *_LOSSES,
+    "loss_balancing",
+    *_DIAGNOSTICS,
+    "intra_option_value_mean",
+    "option_advantage_mean",
+)
+
+logger = logging.getLogger(__name__)
+
+
+class SoftOptionCriticLoss(LossModule):
+    r"""Soft Option-Critic loss (paper §3, eqs. 14-17; appendix 7.1).
+
+    Two intra-option critics :math:`Q_{\phi_j}(s,\cdot,a)` and two inter-option critics
+    :math:`Q_{\psi_j}(s,\cdot)` are vmapped ensembles with polyak target copies (move them with
+    :class:`torchrl.objectives.SoftUpdate`). With :math:`\omega` the stored option ``option``,
+    one reparametrised draw :math:`\tilde a \sim \pi_\omega(\cdot|s)` and
+    :math:`\bar Q_\psi = \min_j \bar Q_{\psi_j}` (target inter-critics):
+
+    * inter-Q (eq. 14): :math:`Q_{\psi_i}(s,\omega) \to \min_j \bar Q_{\phi_j}(s,\omega,\tilde a) - \alpha\log\pi_\omega(\tilde a|s)`;
+    * intra-Q (eq. 15): :math:`Q_{\phi_i}(s,\omega,a) \to r + \gamma(1-\text{terminated})\,[(1-\beta_\omega(s'))\bar Q_\psi(s',\omega) + \beta_\omega(s')\sum_{\omega'}\pi_\Omega(\omega'|s')\bar Q_\psi(s',\omega')]`,
+      with the exact :math:`\epsilon`-greedy expectation :math:`\pi_\Omega(\omega'|s') = \epsilon/n + (1-\epsilon)\,1[\omega'=\arg\max \bar Q_\psi(s',\cdot)]`
+      (:math:`\epsilon=0` gives :math:`V_\psi = \max_\omega \bar Q_\psi`, eq. 13) and :math:`\beta` from the current termination network, detached;
+    * actor (eq. 16): :math:`\alpha\log\pi_\omega(\tilde a|s) - \min_j Q_{\phi_j}(s,\omega,\tilde a)` (online critics, their parameters detached);
+    * termination (eq. 17): :math:`\beta_\omega(s')\,(Q_\psi(s',\omega) - \max_{\omega'} Q_\psi(s',\omega') + \xi)`, masked where
+      ``terminated`` (no option continues there and :math:`Q_\psi` is never trained on terminal states).
+      :math:`Q_\psi` here is the min of the two *online* inter-critics, detached: eq. 17 writes the
+      current :math:`Q_\psi`, as in option-critic, the termination follows the policy over options
+      without the polyak lag, and the min is the same pessimistic estimate the targets use;
+    * temperature: ``loss_alpha`` :math:`= -\log\alpha\,(\log\pi + \mathcal H_{target})` (SAC); with
+      ``fixed_alpha`` it carries no gradient;
+    * ``loss_balancing``: ``balancing_coef`` times the MoE importance + load loss of the actor's and
+      termination network's forward passes in this call (0 without sparse MoE layers; MoE layers
+      inside the vmapped critics record nothing).
+
+    Each of the 2 + 2 critics regresses *its own output* on the shared target (the authors' code
+    trained the second Q network on the first one's output). ``"l2"`` is :math:`\tfrac12(Q-y)^2`
+    as in eqs. 14-15, summed over the critics of a level and averaged over the batch.
+
+    The modules passed as critics stay live: after construction their parameters share storage
+    with the first member of each ensemble (:math:`Q_{\phi_1}`, :math:`Q_{\psi_1}`, initialised from
+    them), so an option selector built on ``inter_qvalue_network`` acts on the trained
+    :math:`Q_{\psi_1}`. Build optimizers from ``loss.parameters()``, never from the modules.
+
+    Args:
+        actor_network: ``ProbabilisticActor`` (TanhNormal, ``return_log_prob=True``) reading
+            ``observation`` and ``option``, writing ``action``.
+        intra_qvalue_network: reads ``observation`` and ``action``, writes ``intra_option_value``
+            ``[*B, n]`` (:math:`Q_\phi(s,\cdot,a)`).
+        inter_qvalue_network: reads ``observation``, writes ``option_value`` ``[*B, n]``.
+        termination_network: reads ``observation``, writes ``termination_prob`` ``[*B, n]``.
+
+    Keyword Args:
+        num_options: number of options ``n >= 1``.
+        num_qvalue_nets: critics per level (paper: 2). Defaults to 2.
+        epsilon: :math:`\epsilon` of :math:`\pi_\Omega`: a float in [0, 1], or an object with a live
+            ``eps`` tensor (e.g. TorchRL's ``EGreedyModule``) that the loss reads at every call so
+            that it follows the selector's schedule. Settable: ``loss.epsilon = 0.1``. Defaults to 0.05.
+        termination_reg: :math:`\xi` of eq. 17. Defaults to 0.01.
+        loss_function: ``"l2"`` (default), ``"smooth_l1"`` or ``"l1"`` for both critic levels.
+        alpha_init: initial :math:`\alpha`. Defaults to 1.0.
+        fixed_alpha: keep :math:`\alpha` at ``alpha_init``. Defaults to ``False``.
+        target_entropy: float, or ``"auto"`` (``-action_dim``, from ``action_spec`` or the actor's spec).
+        action_spec: action spec for ``target_entropy="auto"``.
+        balancing_coef: weight of the MoE balancing loss. Defaults to 0.01.
+        separate_losses: if ``True``, critic parameters shared with the actor or the termination
+            network (a shared expert bank) are detached in the critics, i.e. trained by the
+            actor/termination losses only; if ``False`` the critics get their own copies (as in
+            ``SACLoss``). Defaults to ``False``.
+        reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
+        deactivate_vmap: loop over ensemble members instead of ``torch.vmap``.
+
+    Value estimator: TD(0) only (``make_value_estimator(gamma=...)``, default gamma 0.99); the
+    bootstrap is cut by ``("next", "terminated")``, not by ``done``.
+
+    ``torch.compile``: works. ``torch.compile(loss)`` traces the whole forward as one graph with
+    no graph break and matches eager (checked with the eager, aot_eager and inductor backends,
+    torch 2.13 CPU; inductor's first call takes about a minute on CPU). ``epsilon`` is read from
+    a tensor, so the selector's schedule does not force recompiles; switching between a float
+    and a selector does (once).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_options.modules import (make_intra_option_actor, make_intra_option_critic,
+        ...     make_option_value_critic, make_termination_head)
+        >>> n_obs, n_act, n_opt, B = 3, 2, 2, 4
+        >>> spec = Bounded(-1.0, 1.0, (n_act,))
+        >>> actor = make_intra_option_actor(n_obs, spec, n_opt, backbone="per_option", num_cells=16)
+        >>> intra = make_intra_option_critic(n_obs, spec, n_opt, num_cells=16)
+        >>> inter = make_option_value_critic(n_obs, n_opt, num_cells=16)
+        >>> term = make_termination_head(n_obs, n_opt, num_cells=16)
+        >>> loss = SoftOptionCriticLoss(actor, intra, inter, term, num_options=n_opt, epsilon=0.1)
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(B, n_obs), "option": torch.randint(n_opt, (B,)),
+        ...     "action": torch.rand(B, n_act) * 2 - 1,
+        ...     "next": {"observation": torch.randn(B, n_obs), "reward": torch.randn(B, 1),
+        ...              "done": torch.zeros(B, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(B, 1, dtype=torch.bool)}}, [B])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_balancing', 'loss_inter_qvalue', 'loss_intra_qvalue', 'loss_termination']
+        >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (``loss.set_keys(name=key)``), defaults from DESIGN.md §3.
+
+        Attributes:
+            action: the action taken (and the actor's sample key). Defaults to ``"action"``.
+            option: the option that chose ``action``, ``[*B]`` int64. Defaults to ``"option"``.
+            intra_option_value: output of the intra-option critic. Defaults to ``"intra_option_value"``.
+            option_value: output of the inter-option critic. Defaults to ``"option_value"``.
+            termination_prob: output of the termination network. Defaults to ``"termination_prob"``.
+            priority: where the intra-critic TD error is written. Defaults to ``"td_error"``.
+            reward, done, terminated: read under ``"next"``.
+        """
+
+        action: NestedKey = "action"
+        option: NestedKey = "option"
+        intra_option_value: NestedKey = "intra_option_value"
+        option_value: NestedKey = "option_value"
+        termination_prob: NestedKey = "termination_prob"
+        priority: NestedKey = "td_error"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    _schedulable_buffers = frozenset({"termination_reg", "balancing_coef"})
+
+    actor_network: TensorDictModule
+    intra_qvalue_network: TensorDictModule
+    inter_qvalue_network: TensorDictModule
+    termination_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    intra_qvalue_network_params: TensorDictParams
+    inter_qvalue_network_params: TensorDictParams
+    termination_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_intra_qvalue_network_params: TensorDictParams
+    target_inter_qvalue_network_params: TensorDictParams
+    target_termination_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        intra_qvalue_network: TensorDictModule,
+        inter_qvalue_network: TensorDictModule,
+        termination_network: TensorDictModule,
+        *,
+        num_options: int,
+        num_qvalue_nets: int = 2,
+        epsilon: float | nn.Module = 0.05,
+        termination_reg: float = 0.01,
+        loss_function: str = "l2",
+        alpha_init: float = 1.0,
+        fixed_alpha: bool = False,
+        target_entropy: float | str = "auto",
+        action_spec: TensorSpec | None = None,
+        balancing_coef: float = 0.01,
+        separate_losses: bool = False,
+        reduction: str = "mean",
+        deactivate_vmap: bool = False,
+    ) -> None:
+        check_arguments(
+            num_options=num_options,
+            num_qvalue_nets=num_qvalue_nets,
+            loss_function=loss_function,
+            reduction=reduction,
+            alpha_init=alpha_init,
+            balancing_coef=balancing_coef,
+            termination_reg=termination_reg,
+        )
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        self.num_options = num_options
+        self.num_qvalue_nets = num_qvalue_nets
+        self.loss_function = loss_function
+        self.reduction = reduction
+        self.deactivate_vmap = deactivate_vmap
+        self.fixed_alpha = fixed_alpha
+
+        self.convert_to_functional(actor_network, "actor_network")
+        self.convert_to_functional(termination_network, "termination_network")
+        policy_params = list(actor_network.parameters()) + list(termination_network.parameters())
+        # SACLoss' ``separate_losses``: shared parameters become detached expansions in the critics.
+        compare_against = policy_params if separate_losses else None
+        for module, name in (
+            (intra_qvalue_network, "intra_qvalue_network"),
+            (inter_qvalue_network, "inter_qvalue_network"),
+        ):
+            self.convert_to_functional(
+                module,
+                name,
+                num_qvalue_nets,
+                create_target_params=True,
+                compare_against=compare_against,
+            )
+            keys = init_first_member(
+                module,
+                getattr(self, name + "_params"),
+                self._modules["target_" + name + "_params"],
+                set(policy_params),
+            )  # (not getattr for the targets: that would warn "no updater")
+            self.__dict__.setdefault("_first_member_keys", {})[name] = keys
+        self._bind_first_members()
+
+        device = next(iter(self.parameters()), torch.empty(())).device
+        log_alpha = torch.tensor(math.log(alpha_init), device=device)
+        if fixed_alpha:
+            self.register_buffer("log_alpha", log_alpha)
+        else:
+            self.register_parameter("log_alpha", nn.Parameter(log_alpha))
+        self.register_buffer(
+            "target_entropy",
+            torch.tensor(
+                resolve_target_entropy(
+                    target_entropy, action_spec, actor_network, self.tensor_keys.action
+                ),
+                device=device,
+            ),
+        )
+        self.register_buffer("termination_reg", torch.tensor(float(termination_reg), device=device))
+        self.register_buffer("balancing_coef", torch.tensor(float(balancing_coef), device=device))
+        self.register_buffer("_epsilon", torch.zeros((), device=device))
+        self.epsilon = epsilon
+        self._make_vmap()
+        sample_keys = getattr(actor_network, "dist_sample_keys", None)
+        if sample_keys and len(sample_keys) == 1:
+            self.set_keys(action=sample_keys[0])
+
+    def _bind_first_members(self) -> None:
+        for name, keys in self.__dict__["_first_member_keys"].items():
+            bind_first_member(getattr(self, name), getattr(self, name + "_params"), keys)
+
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        if "_first_member_keys" in self.__dict__:
+            self._bind_first_members()  # device/dtype moves re-allocate the ensembles
+        return out
+
+    def _make_vmap(self) -> None:
+        kwargs = {"randomness": self.vmap_randomness, "pseudo_vmap": self.deactivate_vmap}
+        self._vmap_intra = vmap_module(self.intra_qvalue_network, (None, 0), **kwargs)
+        self._vmap_inter = vmap_module(self.inter_qvalue_network, (None, 0), **kwargs)
+
+    @property
+    def vmap_randomness(self) -> str:
+        """``"different"`` when a critic draws random numbers (dropout, noisy MoE gates), else ``"error"``."""
+        if self._vmap_randomness is None:
+            random = module_is_random(self.intra_qvalue_network) or module_is_random(
+                self.inter_qvalue_network
+            )
+            self._vmap_randomness = "different" if random else "error"
+        return self._vmap_randomness
+
+    # --- epsilon of pi_Omega ----------------------------------------------------------------
+    @property
+    def epsilon(self) -> Tensor:
+        """:math:`\\epsilon` of the :math:`\\epsilon`-greedy :math:`\\pi_\\Omega`, read live from the selector if one was given."""
+        source = self.__dict__.get("_epsilon_source")
+        if source is not None:
+            return torch.as_tensor(source.eps).to(self._epsilon)
+        return self._epsilon
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "epsilon":  # nn.Module.__setattr__ would register a selector as a submodule
+            self._set_epsilon(value)
+            return
+        super().__setattr__(name, value)
+
+    def _set_epsilon(self, value: float | nn.Module) -> None:
+        fixed, source = parse_epsilon(value)
+        if fixed is not None:
+            self._epsilon.fill_(fixed)
+        # kept out of the module tree: the selector's networks are not this loss's parameters
+        self.__dict__["_epsilon_source"] = source
+
+    @property
+    @_cache_values
+    def _cached_detached_intra_params(self) -> TensorDictBase:
+        # shares storage with the parameters: stays in step with the optimizer
+        return self.intra_qvalue_network_params.detach()
+
+    @property
+    @_cache_values
+    def _cached_detached_inter_params(self) -> TensorDictBase:
+        return self.inter_qvalue_network_params.detach()
+
+    @property
+    def _alpha(self) -> Tensor:
+        with torch.no_grad():
+            return self.log_alpha.exp()
+
+    # --- keys and value estimator -----------------------------------------------------------
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+
+    def make_value_estimator(
+        self, value_type: ValueEstimators | None = None, **hyperparams
+    ) -> SoftOptionCriticLoss:
+        """TD(0) estimator (``gamma``, default 0.99); eq. 15's bootstrap value is passed to it directly."""
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            return self
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=(ValueEstimators.TD0,),
+            tensor_keys={
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            value_network=None,
+            **hp,
+        )
+        return self
+
+    def _set_in_keys(self) -> None:
+        keys = self.tensor_keys
+        next_in = [*self.inter_qvalue_network.in_keys, *self.termination_network.in_keys]
+        in_keys = [
+            keys.action,
+            keys.option,
+            ("next", keys.reward),
+            ("next", keys.done),
+            ("next", keys.terminated),
+            *self.actor_network.in_keys,
+            *self.intra_qvalue_network.in_keys,
+            *self.inter_qvalue_network.in_keys,
+            *[("next", key) for key in next_in],
+        ]
+        self._in_keys = list(dict.fromkeys(in_keys))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            self._out_keys = list(_OUT_KEYS)
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
+
+    # --- the loss -----------------------------------------------------------------------------
+    def _option(self, tensordict: TensorDictBase) -> Tensor:
+        option = tensordict.get(self.tensor_keys.option)
+        if option.shape != tensordict.shape and option.shape == (*tensordict.shape, 1):
+            option = option.squeeze(-1)
+        return option.long()
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        option = self._option(tensordict)
+        batch = option.shape
+        next_td = tensordict.get("next")
+        alpha = self._alpha
+
+        # One reparametrised draw a~ ~ pi_omega(.|s_t): eq. 14 target (detached) and eq. 16.
+        actor_td = tensordict.select(*self.actor_network.in_keys, strict=False)
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            self.actor_network_params.to_module(self.actor_network, preserve_module_state=False),
+        ):
+            dist = self.actor_network.get_dist(actor_td)
+            balancing = moe_balancing_loss(self.actor_network)
+        action, log_prob = rsample_with_log_prob(dist)
+        log_prob = log_prob.reshape(batch)
+
+        # Q_phi(s, omega, a~): online critics with detached parameters (eq. 16, gradient through a~) ...
+        sampled_td = tensordict.select(*self.intra_qvalue_network.in_keys, strict=False)
+        sampled_td.set(keys.action, action)
+        q_actor = self._vmap_intra(sampled_td, self._cached_detached_intra_params).get(
+            keys.intra_option_value
+        )
+        loss_actor = alpha * log_prob - pick_option(q_actor, option).min(0).values
+        with torch.no_grad():  # ... and the target critics (eq. 14); no backward through these
+            sampled_td.set(keys.action, action.detach())
+            q_target = self._vmap_intra(sampled_td, self.target_intra_qvalue_network_params)
+            q_target = pick_option(q_target.get(keys.intra_option_value), option).min(0).values
+            inter_target = q_target - alpha * log_prob.detach()
+
+        # Online critics on the data: each critic's own prediction.
+        data_td = tensordict.select(*self.intra_qvalue_network.in_keys, strict=False)
+        intra_pred = self._vmap_intra(data_td, self.intra_qvalue_network_params).get(
+            keys.intra_option_value
+        )
+        intra_pred = pick_option(intra_pred, option)  # [num_q, *B]
+        inter_in = self.inter_qvalue_network.in_keys
+        inter_now = self._vmap_inter(
+            tensordict.select(*inter_in, strict=False), self.inter_qvalue_network_params
+        )
+        inter_pred = pick_option(inter_now.get(keys.option_value), option)  # [num_q, *B]
+        with torch.no_grad():  # online (eq. 17) and target (eq. 15) inter-critics at s'
+            next_inter_td = next_td.select(*inter_in, strict=False)
+            # two calls: cheaper than concatenating both parameter sets at every update
+            inter_next_online = self._vmap_inter(next_inter_td, self._cached_detached_inter_params)
+            inter_next_online = (
+                inter_next_online.get(keys.option_value).min(0).values
+            )  # Q_psi(s', .)
+            inter_next_target = self._vmap_inter(
+                next_inter_td, self.target_inter_qvalue_network_params
+            )
+            inter_next_target = (
+                inter_next_target.get(keys.option_value).min(0).values
+            )  # bar Q_psi(s', .)
+
+        # beta_omega(s') from the current termination network (s' and the option that was running).
+        term_td = next_td.select(*self.termination_network.in_keys, strict=False)
+        with self.termination_network_params.to_module(
+            self.termination_network, preserve_module_state=False
+        ):
+            termination_all = self.termination_network(term_td).get(keys.termination_prob)
+            balancing = balancing + moe_balancing_loss(self.termination_network)
+        if termination_all.shape != (*batch, self.num_options):
+            raise RuntimeError(
+                f"{keys.termination_prob} must have shape [*B, num_options]={[*batch, self.num_options]}, "
+                f"got {list(termination_all.shape)}."
+            )
+        termination_prob = pick_option(termination_all, option)
+
+        # eq. 15: exact expectation over the epsilon-greedy pi_Omega at s', beta detached.
+        epsilon = self.epsilon
+        next_value = intra_option_bootstrap(
+            inter_next_target, termination_prob.detach(), option, epsilon
+        )
+        reward = tensordict.get(("next", keys.reward))
+        intra_target = self.value_estimator.value_estimate(
+            tensordict, next_value=next_value.reshape(reward.shape)
+        )
+        intra_target = intra_target.reshape(batch).detach()
+
+        # eq. 17 with detached online critics; terminal s' carry no termination decision.
+        terminated = next_td.get(keys.terminated, None)
+        if terminated is None:
+            terminated = next_td.get(keys.done)
+        loss_termination, advantage = termination_objective(
+            termination_prob,
+            inter_next_online,
+            option,
+            self.termination_reg,
+            ~terminated.reshape(batch),
+        )
+        loss_intra = critic_regression(intra_pred, intra_target, self.loss_function)
+        loss_inter = critic_regression(inter_pred, inter_target, self.loss_function)
+        loss_alpha = -self.log_alpha * (log_prob.detach() + self.target_entropy)
+        tensordict.set(keys.priority, (intra_pred - intra_target).detach().abs().max(0).values)
+
+        reduce = self._reduce_loss
+        out = {
+            "loss_intra_qvalue": reduce(loss_intra, tensordict=tensordict),
+            "loss_inter_qvalue": reduce(loss_inter, tensordict=tensordict),
+            "loss_actor": reduce(loss_actor, tensordict=tensordict),
+            "loss_termination": reduce(loss_termination, tensordict=tensordict),
+            "loss_alpha": reduce(loss_alpha, tensordict=tensordict),
+            "loss_balancing": self.balancing_coef * balancing,
+            "alpha": alpha,
+            "entropy": -log_prob.detach().mean(),
+            "epsilon": epsilon.detach().clone(),
+            "termination_prob_mean": termination_prob.detach().mean(),
+            "option_value_mean": inter_pred.detach().mean(),
+            "intra_option_value_mean": intra_pred.detach().mean(),
+            "option_advantage_mean": advantage.mean(),
+        }
+        td_out = TensorDict(out, batch_size=[])
+        self._clear_weakrefs(
+            tensordict,
+            td_out,
+            "actor_network_params",
+            "termination_network_params",
+            "intra_qvalue_network_params",
+            "inter_qvalue_network_params",
+            "target_intra_qvalue_network_params",
+            "target_inter_qvalue_network_params",
+        )
+        return td_out
