@@ -48,6 +48,7 @@ from continual_soc_io import (
     summary_table,
     write_json,
 )
+from continual_soc_updaters import make_target_updater, make_updater
 from continual_soc_utils import (
     ConfigError,
     is_option_algo,
@@ -55,8 +56,6 @@ from continual_soc_utils import (
     make_collector,
     make_env,
     make_replay_buffer,
-    make_target_updater,
-    make_updater,
     uses_mer,
     validate_config,
 )

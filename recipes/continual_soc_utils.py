@@ -11,13 +11,12 @@ import functools
 import logging
 from typing import Any
 
-import torch
 from omegaconf import DictConfig
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
-from torchrl.objectives import LossModule, SACLoss, SoftUpdate
+from torchrl.objectives import LossModule, SACLoss
 
 from torchrl_options.data import ReservoirWriter
 from torchrl_options.envs import ContinualSchedule, make_hidden_mode_env, parse_modes
@@ -29,7 +28,7 @@ from torchrl_options.modules import (
 )
 from torchrl_options.modules.option_selector import OptionSelector
 from torchrl_options.modules.option_state import make_option_primer
-from torchrl_options.objectives import MetaExperienceReplay, SoftOptionCriticLoss
+from torchrl_options.objectives import SoftOptionCriticLoss
 
 logger = logging.getLogger(__name__)
 
@@ -312,78 +311,6 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
         sampler=RandomSampler(),
         batch_size=int(cfg.optim.batch_size),
     )
-
-
-class PlainUpdater:
-    """One Adam step on the summed ``loss_*`` entries (the non-MER algos)."""
-
-    def __init__(self, loss: LossModule, lr: float, max_grad_norm: float) -> None:
-        self.loss = loss
-        self.params = [p for p in loss.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
-        self.max_grad_norm = max_grad_norm
-
-    def update(self, batch) -> dict[str, torch.Tensor]:
-        out = self.loss(batch)
-        total = sum(value for key, value in out.items() if key.startswith("loss_"))
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm)
-        self.optimizer.step()
-        logs = {key: value.detach() for key, value in out.items() if value.numel() == 1}
-        logs["grad_norm"] = grad_norm.detach()
-        return logs
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.optimizer.load_state_dict(state["optimizer"])
-
-
-class MERUpdater:
-    """Meta-Experience Replay updates: the current batch plus reservoir memories."""
-
-    def __init__(self, loss: LossModule, buffer: TensorDictReplayBuffer, cfg: DictConfig) -> None:
-        mer_cfg = cfg.mer
-        self.mer = MetaExperienceReplay(
-            loss,
-            buffer,
-            inner_lr=float(mer_cfg.inner_lr),
-            within_batch_meta_lr=float(mer_cfg.within_batch_beta),
-            across_batch_meta_lr=float(mer_cfg.across_batch_gamma),
-            num_inner_batches=int(mer_cfg.num_batches),
-            inner_batch_steps=int(mer_cfg.batches_per_step),
-            memory_batch_size=int(cfg.optim.batch_size),
-            max_grad_norm=float(cfg.optim.max_grad_norm),
-            extend_buffer=False,  # the loop writes each collected batch once, after its updates
-            generator=torch.Generator().manual_seed(int(cfg.seed)),
-        )
-        self.optimizer = None
-        if mer_cfg.meta_optimizer == "adam":
-            self.optimizer = torch.optim.Adam(self.mer.params, lr=float(cfg.optim.lr))
-            self.mer.meta_optimizer = self.optimizer
-
-    def update(self, batch) -> dict[str, torch.Tensor]:
-        out = self.mer.update(batch)
-        return {key: value.detach() for key, value in out.items() if value.numel() == 1}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict() if self.optimizer is not None else {}}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if self.optimizer is not None:
-            self.optimizer.load_state_dict(state["optimizer"])
-
-
-def make_updater(cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer):
-    if uses_mer(cfg.algo):
-        return MERUpdater(loss, buffer, cfg)
-    return PlainUpdater(loss, float(cfg.optim.lr), float(cfg.optim.max_grad_norm))
-
-
-def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate:
-    return SoftUpdate(loss, tau=float(cfg.loss.tau))
 
 
 def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, total_frames: int):
