@@ -319,7 +319,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     ``collector.num_workers == 1``: a ``Collector``; more: a ``MultiSyncCollector`` with one
     process per worker (each worker holds ``1/num_workers`` of every task's frames).
     ``collector.backend=ray`` / ``distributed`` use TorchRL's ``RayCollector`` /
-    ``DistributedDataCollector`` (those need ``ray`` / a torch.distributed launcher; see the README).
+    ``DistributedCollector`` (those need ``ray`` / a torch.distributed launcher; see the README).
     """
     from torchrl.collectors import Collector, MultiSyncCollector
 
@@ -343,9 +343,13 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
 
         return RayCollector(factories, policy, num_collectors=workers, **common)
     if cfg.collector.backend == "distributed":
-        from torchrl.collectors.distributed import DistributedDataCollector
+        from torchrl.collectors.distributed import DistributedCollector
 
-        return DistributedDataCollector(factories, policy, launcher="submitit_delayed", **common)
+        # launcher "mp": processes on this machine over torch.distributed (gloo); "submitit":
+        # SLURM jobs across machines (pip install submitit).
+        return DistributedCollector(
+            factories, policy, launcher=str(cfg.collector.launcher), sync=True, **common
+        )
     if workers == 1:
         return Collector(factories[0](), policy, **common)
     return MultiSyncCollector(factories, policy, **common)

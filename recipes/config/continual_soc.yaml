@@ -60,6 +60,7 @@ collector:
   frames_per_batch: 250
   num_workers: 1         # > 1: MultiSyncCollector over processes
   backend: local         # local | ray | distributed (TorchRL distributed collectors)
+  launcher: mp           # distributed backend: mp (local processes) | submitit (SLURM)
 
 eval:
   interval_frames: 2000  # evaluate every task seen so far and the next one

@@ -195,17 +195,13 @@ def test_sigkill_then_resume_completes_with_the_checkpointed_buffer(recipe, tmp_
     assert len(buffer) == killed_at  # the reservoir held every frame seen before the kill
 
 
-def test_two_local_collector_workers(recipe, tmp_path):
+@pytest.mark.parametrize("backend", ["local", "distributed"])
+def test_two_local_collector_workers(recipe, tmp_path, backend):
+    # local: MultiSyncCollector over 2 processes; distributed: TorchRL's DistributedCollector,
+    # 2 processes on this machine talking torch.distributed (gloo) over loopback.
     run_dir = tmp_path / "run"
-    cfg = _compose(
-        [
-            "algo=soc_moe",
-            f"run_dir={run_dir}",
-            *TINY,
-            "collector.num_workers=2",
-            "logger.backend=none",
-        ]
-    )
+    overrides = ["algo=soc_moe", f"run_dir={run_dir}", *TINY, "collector.num_workers=2"]
+    cfg = _compose([*overrides, f"collector.backend={backend}", "logger.backend=none"])
     results = recipe.train(cfg, run_dir)
     assert results["frames"] == 200
     assert np.isfinite(np.asarray(results["R"], dtype=float)).all()
