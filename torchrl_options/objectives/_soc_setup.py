@@ -1,5 +1,6 @@
 """Construction helpers of ``SoftOptionCriticLoss``: argument checks, the epsilon source,
-critic ensembles that keep the passed module live, the SAC-style automatic target entropy.
+critic ensembles that keep the passed module live, the SAC-style automatic target entropy, and
+the key plumbing (``in_keys``, ``out_keys``, the value estimator's keys).
 
 ``LossModule.convert_to_functional(module, expand_dim=N)`` stacks ``N`` freshly resampled
 copies of the module's parameters, so the module the user passed (which the option selector
@@ -22,8 +23,23 @@ __all__ = [
     "parse_epsilon",
     "init_first_member",
     "bind_first_member",
+    "setup_first_member",
+    "bind_first_members",
     "resolve_target_entropy",
+    "OUT_KEYS",
+    "loss_in_keys",
+    "value_estimator_keys",
 ]
+
+_LOSSES = ("loss_intra_qvalue", "loss_inter_qvalue", "loss_actor", "loss_termination", "loss_alpha")
+_DIAGNOSTICS = ("alpha", "entropy", "epsilon", "termination_prob_mean", "option_value_mean")
+OUT_KEYS = (
+    *_LOSSES,
+    "loss_balancing",
+    *_DIAGNOSTICS,
+    "intra_option_value_mean",
+    "option_advantage_mean",
+)
 
 
 def check_arguments(
@@ -105,6 +121,24 @@ def bind_first_member(module: nn.Module, params: TensorDictBase, keys: list[Nest
             owner._buffers[leaf] = member0
 
 
+def setup_first_member(loss: nn.Module, name: str, module: nn.Module, shared: set) -> None:
+    """:func:`init_first_member` for the critic ``module`` that ``loss.convert_to_functional``
+    stored as ``name``; its own keys are kept for :func:`bind_first_members`."""
+    keys = init_first_member(
+        module,
+        getattr(loss, name + "_params"),
+        loss._modules["target_" + name + "_params"],
+        shared,
+    )  # (not getattr for the targets: that would warn "no updater")
+    loss.__dict__.setdefault("_first_member_keys", {})[name] = keys
+
+
+def bind_first_members(loss: nn.Module) -> None:
+    """:func:`bind_first_member` for every critic set up by :func:`setup_first_member`."""
+    for name, keys in loss.__dict__["_first_member_keys"].items():
+        bind_first_member(getattr(loss, name), getattr(loss, name + "_params"), keys)
+
+
 def resolve_target_entropy(
     target_entropy: float | str,
     action_spec: TensorSpec | None,
@@ -126,3 +160,36 @@ def resolve_target_entropy(
             "target_entropy='auto' needs the action spec: pass action_spec or a float target_entropy."
         )
     return -float(spec.shape[len(container_shape) :].numel())
+
+
+def loss_in_keys(
+    tensor_keys,
+    actor: nn.Module,
+    intra_critic: nn.Module,
+    inter_critic: nn.Module,
+    termination: nn.Module,
+) -> list[NestedKey]:
+    """Every key ``forward`` reads, without duplicates: the loss's own keys and the networks'
+    ``in_keys`` (the inter-option critic and termination network also under ``"next"``)."""
+    next_in = [*inter_critic.in_keys, *termination.in_keys]
+    in_keys = [
+        tensor_keys.action,
+        tensor_keys.option,
+        ("next", tensor_keys.reward),
+        ("next", tensor_keys.done),
+        ("next", tensor_keys.terminated),
+        *actor.in_keys,
+        *intra_critic.in_keys,
+        *inter_critic.in_keys,
+        *[("next", key) for key in next_in],
+    ]
+    return list(dict.fromkeys(in_keys))
+
+
+def value_estimator_keys(tensor_keys) -> dict[str, NestedKey]:
+    """The value estimator's ``reward`` / ``done`` / ``terminated`` keys, from the loss's."""
+    return {
+        "reward": tensor_keys.reward,
+        "done": tensor_keys.done,
+        "terminated": tensor_keys.terminated,
+    }

@@ -7,35 +7,18 @@ the first-order gradient-alignment objective of eq. 18 as an alternative meta ob
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Iterable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import ReplayBuffer
+
+from torchrl_options.objectives._mer_utils import UpdateLog, check_arguments, flat_dot
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["MetaExperienceReplay"]
-
-_POSITIONS = ("first", "last", "random")
-_OBJECTIVES = ("reptile", "gradient_alignment")
-
-
-def _flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    return sum((x * y).sum() for x, y in zip(a, b))
-
-
-def _cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    dot = _flat_dot(a, b)
-    norm = (_flat_dot(a, a) * _flat_dot(b, b)).sqrt()
-    return dot / norm.clamp_min(1e-12)
-
-
-def _check(condition: bool, name: str, accepted: str, value: object) -> None:
-    if not condition:
-        raise ValueError(f"{name} must be {accepted}, got {value!r}.")
 
 
 class MetaExperienceReplay:
@@ -171,45 +154,18 @@ class MetaExperienceReplay:
         parameters: Iterable[torch.Tensor] | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
-        _check(inner_lr > 0, "inner_lr", "> 0", inner_lr)
-        _check(
-            0 < within_batch_meta_lr <= 1, "within_batch_meta_lr", "in (0, 1]", within_batch_meta_lr
-        )
-        _check(
-            0 < across_batch_meta_lr <= 1, "across_batch_meta_lr", "in (0, 1]", across_batch_meta_lr
-        )
-        for name, value in (
-            ("num_inner_batches", num_inner_batches),
-            ("inner_batch_steps", inner_batch_steps),
-            ("min_memory_size", min_memory_size),
-        ):
-            _check(isinstance(value, int) and value >= 1, name, "an int >= 1", value)
-        _check(
-            memory_batch_size is None or memory_batch_size >= 1,
-            "memory_batch_size",
-            ">= 1 or None",
-            memory_batch_size,
-        )
-        _check(
-            current_batch_position in _POSITIONS,
-            "current_batch_position",
-            f"one of {_POSITIONS}",
-            current_batch_position,
-        )
-        _check(
-            meta_objective in _OBJECTIVES, "meta_objective", f"one of {_OBJECTIVES}", meta_objective
-        )
-        _check(
-            alignment_coef >= 0 and (not alignment_coef or meta_objective == "gradient_alignment"),
-            "alignment_coef",
-            ">= 0 and is only used with meta_objective='gradient_alignment'",
-            alignment_coef,
-        )
-        _check(
-            max_grad_norm is None or max_grad_norm > 0,
-            "max_grad_norm",
-            "> 0 or None",
-            max_grad_norm,
+        check_arguments(
+            inner_lr=inner_lr,
+            within_batch_meta_lr=within_batch_meta_lr,
+            across_batch_meta_lr=across_batch_meta_lr,
+            num_inner_batches=num_inner_batches,
+            inner_batch_steps=inner_batch_steps,
+            min_memory_size=min_memory_size,
+            memory_batch_size=memory_batch_size,
+            current_batch_position=current_batch_position,
+            meta_objective=meta_objective,
+            alignment_coef=alignment_coef,
+            max_grad_norm=max_grad_norm,
         )
         self.loss_module = loss_module
         self.replay_buffer = replay_buffer
@@ -300,7 +256,7 @@ class MetaExperienceReplay:
     def _clip(self, grads: list[torch.Tensor]) -> list[torch.Tensor]:
         if self.max_grad_norm is None:
             return grads
-        norm = _flat_dot(grads, grads).sqrt()
+        norm = flat_dot(grads, grads).sqrt()
         scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
         return [g * scale for g in grads]
 
@@ -350,7 +306,7 @@ class MetaExperienceReplay:
                 "use batch.reshape(-1)."
             )
         start = self._snapshot()
-        log = _Log()
+        log = UpdateLog()
         for _ in range(self.num_inner_batches):
             inner_start = self._snapshot() if self.within_batch_meta_lr != 1.0 else None
             memory = self._memory_batches(batch.shape[0])
@@ -364,7 +320,7 @@ class MetaExperienceReplay:
         self._interpolate(start, self.across_batch_meta_lr)
         with torch.no_grad():
             step = [param - origin for param, origin in zip(self.params, start)]
-            step_norm = _flat_dot(step, step).sqrt()
+            step_norm = flat_dot(step, step).sqrt()
         if self.meta_optimizer is not None:
             self._outer_step(start)
         if self.extend_buffer:
@@ -372,7 +328,7 @@ class MetaExperienceReplay:
         return log.result(step_norm)
 
     def _reptile_inner_batch(
-        self, batch: TensorDictBase, memory: list[TensorDictBase], log: _Log
+        self, batch: TensorDictBase, memory: list[TensorDictBase], log: UpdateLog
     ) -> None:
         position = self._current_index(len(memory))
         sequence = list(memory)
@@ -396,7 +352,7 @@ class MetaExperienceReplay:
                 log.add_alignment(current_grads, memory_grads)
 
     def _alignment_inner_batch(
-        self, batch: TensorDictBase, memory: list[TensorDictBase], log: _Log
+        self, batch: TensorDictBase, memory: list[TensorDictBase], log: UpdateLog
     ) -> None:
         current_total, current_out = self._loss(batch)
         log.add(current_out, current_total, True)
@@ -412,7 +368,7 @@ class MetaExperienceReplay:
             total, out = self._loss(minibatch)
             log.add(out, total, False)
             grads = self._grads(total, differentiate, retain_graph=True)
-            dot = _flat_dot(current_grads, grads)
+            dot = flat_dot(current_grads, grads)
             dots.append(dot.detach())
             objective = objective + (total - self.alignment_coef * dot) / len(memory)
             with torch.no_grad():
@@ -429,51 +385,3 @@ class MetaExperienceReplay:
             param.copy_(origin)
         self.meta_optimizer.step()
         self.meta_optimizer.zero_grad(set_to_none=True)
-
-
-class _Log:
-    """Accumulates detached scalars over the inner steps of one update."""
-
-    def __init__(self) -> None:
-        self.sums: dict[str, torch.Tensor] = {}
-        self.num_steps = 0
-        self.current: list[torch.Tensor] = []
-        self.memory: list[torch.Tensor] = []
-        self.cosines: list[torch.Tensor] = []
-        self.dots: list[torch.Tensor] = []
-        self.alignment_dots: list[torch.Tensor] = []
-        self.num_memory_batches = 0
-
-    def add(self, out: TensorDictBase, total: torch.Tensor, is_current: bool) -> None:
-        self.num_steps += 1
-        (self.current if is_current else self.memory).append(total.detach())
-        for key, value in out.items():
-            if (
-                isinstance(key, str)
-                and isinstance(value, torch.Tensor)
-                and value.numel() == 1
-                and value.is_floating_point()
-            ):
-                value = value.detach().reshape(())
-                self.sums[key] = self.sums[key] + value if key in self.sums else value
-
-    def add_alignment(self, current: list[torch.Tensor], memory: list[torch.Tensor]) -> None:
-        self.cosines.append(_cosine(current, memory).detach())
-        self.dots.append(_flat_dot(current, memory).detach())
-
-    def result(self, step_norm: torch.Tensor) -> TensorDictBase:
-        def mean(values: list[torch.Tensor]) -> torch.Tensor:
-            return torch.stack(values).mean() if values else torch.tensor(math.nan)
-
-        out = {key: value / self.num_steps for key, value in self.sums.items()}
-        out.update(
-            current_loss=mean(self.current),
-            memory_loss=mean(self.memory),
-            grad_cosine=mean(self.cosines),
-            grad_dot=mean(self.dots),
-            alignment_dot=mean(self.alignment_dots),
-            num_memory_batches=torch.tensor(self.num_memory_batches),
-            num_inner_steps=torch.tensor(self.num_steps),
-            meta_step_norm=step_norm.detach(),
-        )
-        return TensorDict(out, batch_size=[])

@@ -16,42 +16,31 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, d
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data.tensor_specs import TensorSpec
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
-from torchrl_options.modules import moe_balancing_loss
 from torchrl_options.objectives._functional import cache_values as _cache_values
-from torchrl_options.objectives._functional import (
-    module_is_random,
-    rsample_with_log_prob,
-    vmap_module,
+from torchrl_options.objectives._functional import module_is_random, vmap_module
+from torchrl_options.objectives._soc_critics import (
+    critic_predictions,
+    intra_option_target,
+    next_option_values,
+    next_termination_prob,
+    sampled_action_terms,
 )
 from torchrl_options.objectives._soc_setup import (
-    bind_first_member,
+    OUT_KEYS,
+    bind_first_members,
     check_arguments,
-    init_first_member,
+    loss_in_keys,
     parse_epsilon,
     resolve_target_entropy,
+    setup_first_member,
+    value_estimator_keys,
 )
-from torchrl_options.objectives._soc_terms import (
-    critic_regression,
-    intra_option_bootstrap,
-    pick_option,
-    termination_objective,
-)
+from torchrl_options.objectives._soc_terms import critic_regression, termination_objective
 
 __all__ = ["SoftOptionCriticLoss"]
-
-_LOSSES = ("loss_intra_qvalue", "loss_inter_qvalue", "loss_actor", "loss_termination", "loss_alpha")
-_DIAGNOSTICS = ("alpha", "entropy", "epsilon", "termination_prob_mean", "option_value_mean")
-_OUT_KEYS = (
-    *_LOSSES,
-    "loss_balancing",
-    *_DIAGNOSTICS,
-    "intra_option_value_mean",
-    "option_advantage_mean",
-)
 
 logger = logging.getLogger(__name__)
 
@@ -250,14 +239,8 @@ class SoftOptionCriticLoss(LossModule):
                 create_target_params=True,
                 compare_against=compare_against,
             )
-            keys = init_first_member(
-                module,
-                getattr(self, name + "_params"),
-                self._modules["target_" + name + "_params"],
-                set(policy_params),
-            )  # (not getattr for the targets: that would warn "no updater")
-            self.__dict__.setdefault("_first_member_keys", {})[name] = keys
-        self._bind_first_members()
+            setup_first_member(self, name, module, set(policy_params))
+        bind_first_members(self)
 
         device = next(iter(self.parameters()), torch.empty(())).device
         log_alpha = torch.tensor(math.log(alpha_init), device=device)
@@ -283,14 +266,10 @@ class SoftOptionCriticLoss(LossModule):
         if sample_keys and len(sample_keys) == 1:
             self.set_keys(action=sample_keys[0])
 
-    def _bind_first_members(self) -> None:
-        for name, keys in self.__dict__["_first_member_keys"].items():
-            bind_first_member(getattr(self, name), getattr(self, name + "_params"), keys)
-
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)
         if "_first_member_keys" in self.__dict__:
-            self._bind_first_members()  # device/dtype moves re-allocate the ensembles
+            bind_first_members(self)  # device/dtype moves re-allocate the ensembles
         return out
 
     def _make_vmap(self) -> None:
@@ -349,11 +328,7 @@ class SoftOptionCriticLoss(LossModule):
     # --- keys and value estimator -----------------------------------------------------------
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                reward=self.tensor_keys.reward,
-                done=self.tensor_keys.done,
-                terminated=self.tensor_keys.terminated,
-            )
+            self._value_estimator.set_keys(**value_estimator_keys(self.tensor_keys))
         self._set_in_keys()
 
     def make_value_estimator(
@@ -367,31 +342,20 @@ class SoftOptionCriticLoss(LossModule):
             self,
             value_type,
             supported=(ValueEstimators.TD0,),
-            tensor_keys={
-                "reward": self.tensor_keys.reward,
-                "done": self.tensor_keys.done,
-                "terminated": self.tensor_keys.terminated,
-            },
+            tensor_keys=value_estimator_keys(self.tensor_keys),
             value_network=None,
             **hp,
         )
         return self
 
     def _set_in_keys(self) -> None:
-        keys = self.tensor_keys
-        next_in = [*self.inter_qvalue_network.in_keys, *self.termination_network.in_keys]
-        in_keys = [
-            keys.action,
-            keys.option,
-            ("next", keys.reward),
-            ("next", keys.done),
-            ("next", keys.terminated),
-            *self.actor_network.in_keys,
-            *self.intra_qvalue_network.in_keys,
-            *self.inter_qvalue_network.in_keys,
-            *[("next", key) for key in next_in],
-        ]
-        self._in_keys = list(dict.fromkeys(in_keys))
+        self._in_keys = loss_in_keys(
+            self.tensor_keys,
+            self.actor_network,
+            self.intra_qvalue_network,
+            self.inter_qvalue_network,
+            self.termination_network,
+        )
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -406,7 +370,7 @@ class SoftOptionCriticLoss(LossModule):
     @property
     def out_keys(self) -> list[str]:
         if self._out_keys is None:
-            self._out_keys = list(_OUT_KEYS)
+            self._out_keys = list(OUT_KEYS)
         return self._out_keys
 
     @out_keys.setter
@@ -428,79 +392,24 @@ class SoftOptionCriticLoss(LossModule):
         next_td = tensordict.get("next")
         alpha = self._alpha
 
-        # One reparametrised draw a~ ~ pi_omega(.|s_t): eq. 14 target (detached) and eq. 16.
-        actor_td = tensordict.select(*self.actor_network.in_keys, strict=False)
-        with (
-            set_exploration_type(ExplorationType.RANDOM),
-            self.actor_network_params.to_module(self.actor_network, preserve_module_state=False),
-        ):
-            dist = self.actor_network.get_dist(actor_td)
-            balancing = moe_balancing_loss(self.actor_network)
-        action, log_prob = rsample_with_log_prob(dist)
-        log_prob = log_prob.reshape(batch)
-
-        # Q_phi(s, omega, a~): online critics with detached parameters (eq. 16, gradient through a~) ...
-        sampled_td = tensordict.select(*self.intra_qvalue_network.in_keys, strict=False)
-        sampled_td.set(keys.action, action)
-        q_actor = self._vmap_intra(sampled_td, self._cached_detached_intra_params).get(
-            keys.intra_option_value
+        # One reparametrised draw a~ ~ pi_omega(.|s_t): eq. 16 (online critics, detached
+        # parameters, gradient through a~) and the eq. 14 target (target critics, no backward).
+        log_prob, loss_actor, inter_target, balancing = sampled_action_terms(
+            self, tensordict, option, alpha
         )
-        loss_actor = alpha * log_prob - pick_option(q_actor, option).min(0).values
-        with torch.no_grad():  # ... and the target critics (eq. 14); no backward through these
-            sampled_td.set(keys.action, action.detach())
-            q_target = self._vmap_intra(sampled_td, self.target_intra_qvalue_network_params)
-            q_target = pick_option(q_target.get(keys.intra_option_value), option).min(0).values
-            inter_target = q_target - alpha * log_prob.detach()
-
-        # Online critics on the data: each critic's own prediction.
-        data_td = tensordict.select(*self.intra_qvalue_network.in_keys, strict=False)
-        intra_pred = self._vmap_intra(data_td, self.intra_qvalue_network_params).get(
-            keys.intra_option_value
-        )
-        intra_pred = pick_option(intra_pred, option)  # [num_q, *B]
-        inter_in = self.inter_qvalue_network.in_keys
-        inter_now = self._vmap_inter(
-            tensordict.select(*inter_in, strict=False), self.inter_qvalue_network_params
-        )
-        inter_pred = pick_option(inter_now.get(keys.option_value), option)  # [num_q, *B]
-        with torch.no_grad():  # online (eq. 17) and target (eq. 15) inter-critics at s'
-            next_inter_td = next_td.select(*inter_in, strict=False)
-            # two calls: cheaper than concatenating both parameter sets at every update
-            inter_next_online = self._vmap_inter(next_inter_td, self._cached_detached_inter_params)
-            inter_next_online = (
-                inter_next_online.get(keys.option_value).min(0).values
-            )  # Q_psi(s', .)
-            inter_next_target = self._vmap_inter(
-                next_inter_td, self.target_inter_qvalue_network_params
-            )
-            inter_next_target = (
-                inter_next_target.get(keys.option_value).min(0).values
-            )  # bar Q_psi(s', .)
-
+        # Online critics on the data: each critic's own prediction, [num_q, *B].
+        intra_pred, inter_pred = critic_predictions(self, tensordict, option)
+        # Q_psi(s', .) (online, eq. 17) and bar Q_psi(s', .) (target, eq. 15), no gradient.
+        inter_next_online, inter_next_target = next_option_values(self, next_td)
         # beta_omega(s') from the current termination network (s' and the option that was running).
-        term_td = next_td.select(*self.termination_network.in_keys, strict=False)
-        with self.termination_network_params.to_module(
-            self.termination_network, preserve_module_state=False
-        ):
-            termination_all = self.termination_network(term_td).get(keys.termination_prob)
-            balancing = balancing + moe_balancing_loss(self.termination_network)
-        if termination_all.shape != (*batch, self.num_options):
-            raise RuntimeError(
-                f"{keys.termination_prob} must have shape [*B, num_options]={[*batch, self.num_options]}, "
-                f"got {list(termination_all.shape)}."
-            )
-        termination_prob = pick_option(termination_all, option)
+        termination_prob, termination_balancing = next_termination_prob(self, next_td, option)
+        balancing = balancing + termination_balancing
 
         # eq. 15: exact expectation over the epsilon-greedy pi_Omega at s', beta detached.
         epsilon = self.epsilon
-        next_value = intra_option_bootstrap(
-            inter_next_target, termination_prob.detach(), option, epsilon
+        intra_target = intra_option_target(
+            self, tensordict, inter_next_target, termination_prob, option, epsilon
         )
-        reward = tensordict.get(("next", keys.reward))
-        intra_target = self.value_estimator.value_estimate(
-            tensordict, next_value=next_value.reshape(reward.shape)
-        )
-        intra_target = intra_target.reshape(batch).detach()
 
         # eq. 17 with detached online critics; terminal s' carry no termination decision.
         terminated = next_td.get(keys.terminated, None)

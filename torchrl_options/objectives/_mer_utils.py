@@ -1,0 +1,134 @@
+"""Helpers of ``MetaExperienceReplay``: constructor checks, flat gradient algebra, and the
+per-update diagnostics accumulator behind the TensorDict that :meth:`update` returns.
+
+Private: these are implementation details of :mod:`torchrl_options.objectives.mer`, kept apart
+so that the updater's module reads as the algorithm; nothing here is public API.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+__all__ = ["check_arguments", "flat_dot", "cosine", "UpdateLog"]
+
+_POSITIONS = ("first", "last", "random")
+_OBJECTIVES = ("reptile", "gradient_alignment")
+
+
+def flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    """Dot product of two parameter-shaped lists of tensors, as if each were flattened."""
+    return sum((x * y).sum() for x, y in zip(a, b))
+
+
+def cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    """Cosine similarity of two parameter-shaped lists of tensors."""
+    dot = flat_dot(a, b)
+    norm = (flat_dot(a, a) * flat_dot(b, b)).sqrt()
+    return dot / norm.clamp_min(1e-12)
+
+
+def _check(condition: bool, name: str, accepted: str, value: object) -> None:
+    if not condition:
+        raise ValueError(f"{name} must be {accepted}, got {value!r}.")
+
+
+def check_arguments(
+    *,
+    inner_lr: float,
+    within_batch_meta_lr: float,
+    across_batch_meta_lr: float,
+    num_inner_batches: int,
+    inner_batch_steps: int,
+    min_memory_size: int,
+    memory_batch_size: int | None,
+    current_batch_position: str,
+    meta_objective: str,
+    alignment_coef: float,
+    max_grad_norm: float | None,
+) -> None:
+    """Raises ``ValueError`` naming the bad constructor argument and the accepted values."""
+    _check(inner_lr > 0, "inner_lr", "> 0", inner_lr)
+    _check(0 < within_batch_meta_lr <= 1, "within_batch_meta_lr", "in (0, 1]", within_batch_meta_lr)
+    _check(0 < across_batch_meta_lr <= 1, "across_batch_meta_lr", "in (0, 1]", across_batch_meta_lr)
+    for name, value in (
+        ("num_inner_batches", num_inner_batches),
+        ("inner_batch_steps", inner_batch_steps),
+        ("min_memory_size", min_memory_size),
+    ):
+        _check(isinstance(value, int) and value >= 1, name, "an int >= 1", value)
+    _check(
+        memory_batch_size is None or memory_batch_size >= 1,
+        "memory_batch_size",
+        ">= 1 or None",
+        memory_batch_size,
+    )
+    _check(
+        current_batch_position in _POSITIONS,
+        "current_batch_position",
+        f"one of {_POSITIONS}",
+        current_batch_position,
+    )
+    _check(meta_objective in _OBJECTIVES, "meta_objective", f"one of {_OBJECTIVES}", meta_objective)
+    _check(
+        alignment_coef >= 0 and (not alignment_coef or meta_objective == "gradient_alignment"),
+        "alignment_coef",
+        ">= 0 and is only used with meta_objective='gradient_alignment'",
+        alignment_coef,
+    )
+    _check(
+        max_grad_norm is None or max_grad_norm > 0,
+        "max_grad_norm",
+        "> 0 or None",
+        max_grad_norm,
+    )
+
+
+class UpdateLog:
+    """Accumulates detached scalars over the inner steps of one update."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.num_steps = 0
+        self.current: list[torch.Tensor] = []
+        self.memory: list[torch.Tensor] = []
+        self.cosines: list[torch.Tensor] = []
+        self.dots: list[torch.Tensor] = []
+        self.alignment_dots: list[torch.Tensor] = []
+        self.num_memory_batches = 0
+
+    def add(self, out: TensorDictBase, total: torch.Tensor, is_current: bool) -> None:
+        self.num_steps += 1
+        (self.current if is_current else self.memory).append(total.detach())
+        for key, value in out.items():
+            if (
+                isinstance(key, str)
+                and isinstance(value, torch.Tensor)
+                and value.numel() == 1
+                and value.is_floating_point()
+            ):
+                value = value.detach().reshape(())
+                self.sums[key] = self.sums[key] + value if key in self.sums else value
+
+    def add_alignment(self, current: list[torch.Tensor], memory: list[torch.Tensor]) -> None:
+        self.cosines.append(cosine(current, memory).detach())
+        self.dots.append(flat_dot(current, memory).detach())
+
+    def result(self, step_norm: torch.Tensor) -> TensorDictBase:
+        def mean(values: list[torch.Tensor]) -> torch.Tensor:
+            return torch.stack(values).mean() if values else torch.tensor(math.nan)
+
+        out = {key: value / self.num_steps for key, value in self.sums.items()}
+        out.update(
+            current_loss=mean(self.current),
+            memory_loss=mean(self.memory),
+            grad_cosine=mean(self.cosines),
+            grad_dot=mean(self.dots),
+            alignment_dot=mean(self.alignment_dots),
+            num_memory_batches=torch.tensor(self.num_memory_batches),
+            num_inner_steps=torch.tensor(self.num_steps),
+            meta_step_norm=step_norm.detach(),
+        )
+        return TensorDict(out, batch_size=[])
