@@ -72,11 +72,15 @@ class MERUpdater:
         return {key: value.detach() for key, value in out.items() if value.numel() == 1}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict() if self.optimizer is not None else {}}
+        return {
+            "optimizer": self.optimizer.state_dict() if self.optimizer is not None else {},
+            "generator": self.mer.generator.get_state(),  # where the current batch goes
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if self.optimizer is not None:
             self.optimizer.load_state_dict(state["optimizer"])
+        self.mer.generator.set_state(state["generator"])
 
 
 def make_updater(cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer):
