@@ -24,11 +24,12 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import TensorSpec
-from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.modules import ProbabilisticActor
 
 from torchrl_options.modules._specs import check_action_spec, feature_dim
 from torchrl_options.modules._tdmodule import FastWriteModule
 from torchrl_options.modules.moe import MixtureOfExperts
+from torchrl_options.modules.option_actor import squashed_gaussian_actor
 from torchrl_options.modules.option_networks import OptionwiseMLP, check_num_options
 
 __all__ = ["ModularOptionCritic", "ModularOptionHeads", "make_modular_option_heads", "COMPONENTS"]
@@ -306,21 +307,13 @@ def make_modular_option_heads(
         module = FastWriteModule(
             network.nets["policy"], in_keys=[observation_key, option_key], out_keys=["loc", "scale"]
         )
-        while len(action_spec.shape) > 1:
-            action_spec = action_spec[0]
-        actor = ProbabilisticActor(
+        actor = squashed_gaussian_actor(
             module,
-            in_keys=["loc", "scale"],
-            out_keys=[action_key],
-            spec=action_spec,
-            distribution_class=TanhNormal,
-            distribution_kwargs={
-                "low": action_spec.space.low.float(),
-                "high": action_spec.space.high.float(),
-            },
-            return_log_prob=True,
+            action_spec,
+            action_key=action_key,
+            num_options=num_options,
+            observation_dim=observation_dim,
         )
-        actor.num_options, actor.observation_dim = num_options, observation_dim
     if "termination" in network.components:
         termination = FastWriteModule(
             network.nets["termination"], in_keys=[observation_key], out_keys=[termination_key]

@@ -12,7 +12,7 @@ import logging
 from typing import Literal
 
 import torch
-from tensordict.nn import NormalParamExtractor
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import TensorSpec
@@ -165,6 +165,28 @@ def make_intra_option_actor(
         moe_kwargs=moe_kwargs,
     )
     module = FastWriteModule(net, in_keys=[observation_key, option_key], out_keys=["loc", "scale"])
+    return squashed_gaussian_actor(
+        module,
+        action_spec,
+        action_key=action_key,
+        num_options=num_options,
+        observation_dim=observation_dim,
+    )
+
+
+def squashed_gaussian_actor(
+    module: TensorDictModule,
+    action_spec: TensorSpec,
+    *,
+    action_key: NestedKey,
+    num_options: int,
+    observation_dim: int,
+) -> ProbabilisticActor:
+    """``ProbabilisticActor`` with a ``TanhNormal`` over ``module``'s ``loc``/``scale`` (eq. 16).
+
+    Shared by :func:`make_intra_option_actor` and the modular option critic's policy head.
+    """
+    action_dim = int(action_spec.shape[-1])
     # The env's action spec may carry the env batch dims; the squashing bounds must not.
     low = action_spec.space.low.reshape(-1, action_dim)[0].float()
     high = action_spec.space.high.reshape(-1, action_dim)[0].float()
