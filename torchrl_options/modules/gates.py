@@ -156,6 +156,49 @@ class _GateBase(nn.Module):
         index = gate_index.view(-1, 1, 1).expand(-1, 1, weight.shape[-1])
         return all_gates.gather(1, index).squeeze(1)
 
+    def _add_noise(
+        self,
+        x: torch.Tensor,
+        clean: torch.Tensor,
+        noise_weight: torch.Tensor | None,
+        gate_index: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Shazeer et al.'s noisy logits ``clean + eps * softplus(x W_noise)`` in training mode.
+
+        Returns ``(noisy, noise_std)``, or ``(clean, None)`` without noise (eval mode, or a gate
+        built with ``noisy_gating=False``, whose ``noise_weight`` is ``None``).
+        """
+        if noise_weight is None or not self.training:
+            return clean, None
+        noise_std = F.softplus(self._per_sample_linear(x, noise_weight, gate_index)) + 1e-2
+        return clean + torch.randn_like(clean) * noise_std, noise_std
+
+    def _balance(self, per_sample: torch.Tensor, gate_index: torch.Tensor) -> torch.Tensor:
+        """cv² over experts of ``per_sample [N, E]`` summed per gate, averaged over the gates in use."""
+        per_gate = _per_gate_sum(per_sample, gate_index, self.num_gates)
+        return _mean_over_used_gates(cv_squared(per_gate), gate_index, self.num_gates)
+
+
+class _NoisyTopKBase(_GateBase):
+    """Arguments shared by the two noisy top-k gates."""
+
+    def __init__(
+        self,
+        in_features: int,
+        num_experts: int,
+        k: int,
+        num_gates: int,
+        noisy_gating: bool,
+        importance_weight: float,
+        load_weight: float,
+    ) -> None:
+        super().__init__(in_features, num_experts, num_gates)
+        _check_k(k, num_experts)
+        self.k = k
+        self.noisy_gating = noisy_gating
+        self.importance_weight = importance_weight
+        self.load_weight = load_weight
+
 
 class SoftmaxGate(_GateBase):
     """Dense softmax gate: ``g(x) = softmax(x W_g)`` over all experts, one ``W_g`` per gate.
@@ -178,7 +221,7 @@ class SoftmaxGate(_GateBase):
         return GateOutput(None, logits.softmax(-1), x.new_zeros(()))
 
 
-class NoisyTopKGate(_GateBase):
+class NoisyTopKGate(_NoisyTopKBase):
     """Noisy top-k gating (Shazeer et al. 2017, eqs. 3-9), one parameter set per gate.
 
     ``H(x)_i = (x W_g)_i + eps * softplus((x W_noise)_i)`` during training (no noise in eval
@@ -214,12 +257,9 @@ class NoisyTopKGate(_GateBase):
         importance_weight: float = 1.0,
         load_weight: float = 1.0,
     ) -> None:
-        super().__init__(in_features, num_experts, num_gates)
-        _check_k(k, num_experts)
-        self.k = k
-        self.noisy_gating = noisy_gating
-        self.importance_weight = importance_weight
-        self.load_weight = load_weight
+        super().__init__(
+            in_features, num_experts, k, num_gates, noisy_gating, importance_weight, load_weight
+        )
         # Shazeer et al. initialise the gate at zero: uniform routing at the start.
         self.weight = nn.Parameter(torch.zeros(num_gates, in_features, num_experts))
         if noisy_gating:
@@ -229,25 +269,14 @@ class NoisyTopKGate(_GateBase):
 
     def forward(self, x: torch.Tensor, gate_index: torch.Tensor) -> GateOutput:
         clean = self._per_sample_linear(x, self.weight, gate_index)
-        use_noise = self.noisy_gating and self.training
-        if use_noise:
-            noise_std = F.softplus(self._per_sample_linear(x, self.noise_weight, gate_index)) + 1e-2
-            noisy = clean + torch.randn_like(clean) * noise_std
-        else:
-            noisy = clean
+        noisy, noise_std = self._add_noise(x, clean, self.noise_weight, gate_index)
         top_count = min(self.k + 1, self.num_experts)
         top_values, top_indices = noisy.topk(top_count, dim=-1)
         indices = top_indices[:, : self.k]
         weights = top_values[:, : self.k].softmax(-1)
         if torch.is_grad_enabled():
             loss = self._balancing_loss(
-                clean,
-                noisy,
-                noise_std if use_noise else None,
-                top_values,
-                indices,
-                weights,
-                gate_index,
+                clean, noisy, noise_std, top_values, indices, weights, gate_index
             )
         else:  # nothing to train (e.g. collection): skip the O(N K) load estimate
             loss = clean.new_zeros(())
@@ -260,15 +289,12 @@ class NoisyTopKGate(_GateBase):
             indices, weights, gate_index, self.num_gates, self.num_experts
         )
         if noise_std is not None and self.k < self.num_experts:
-            load = _per_gate_sum(
-                smooth_load(clean, noisy, noise_std, top_values, self.k), gate_index, self.num_gates
-            )
+            load = smooth_load(clean, noisy, noise_std, top_values, self.k)
         else:
             # Without noise the load is a count and has no gradient; Shazeer et al. then use
             # the count as a non-differentiable diagnostic only. Here it still enters as a value.
-            hard = torch.zeros_like(clean).scatter(-1, indices, 1.0)
-            load = _per_gate_sum(hard, gate_index, self.num_gates)
-        load_loss = _mean_over_used_gates(cv_squared(load), gate_index, self.num_gates)
+            load = torch.zeros_like(clean).scatter(-1, indices, 1.0)
+        load_loss = self._balance(load, gate_index)
         return self.importance_weight * importance + self.load_weight * load_loss
 
 
@@ -287,7 +313,7 @@ def _factor(num_experts: int) -> tuple[int, int]:
     return n1, num_experts // n1
 
 
-class ProductKeyTopKGate(_GateBase):
+class ProductKeyTopKGate(_NoisyTopKBase):
     """Noisy top-k gate over product keys: ``O(sqrt(K))`` per sample (Lample et al. 2019).
 
     The experts are laid on an ``n1 x n2`` grid (``K = n1 * n2``, ``n1`` the largest divisor of
@@ -330,14 +356,11 @@ class ProductKeyTopKGate(_GateBase):
         importance_weight: float = 1.0,
         load_weight: float = 1.0,
     ) -> None:
-        super().__init__(in_features, num_experts, num_gates)
-        _check_k(k, num_experts)
+        super().__init__(
+            in_features, num_experts, k, num_gates, noisy_gating, importance_weight, load_weight
+        )
         if key_dim < 2 or key_dim % 2:
             raise ValueError(f"key_dim must be an even int >= 2, got {key_dim}.")
-        self.k = k
-        self.noisy_gating = noisy_gating
-        self.importance_weight = importance_weight
-        self.load_weight = load_weight
         self.grid = _factor(num_experts)
         half = key_dim // 2
         self.query = nn.Parameter(torch.empty(num_gates, in_features, key_dim))
@@ -355,10 +378,8 @@ class ProductKeyTopKGate(_GateBase):
         clean = (
             torch.einsum("nd,nde->ne", q, keys[gate_index]) if self.num_gates > 1 else q @ keys[0]
         )
-        if noise_weight is not None and self.training:
-            std = F.softplus(self._per_sample_linear(x, noise_weight, gate_index)) + 1e-2
-            return clean, clean + torch.randn_like(clean) * std, std
-        return clean, clean, None
+        noisy, std = self._add_noise(x, clean, noise_weight, gate_index)
+        return clean, noisy, std
 
     def forward(self, x: torch.Tensor, gate_index: torch.Tensor) -> GateOutput:
         q = self._per_sample_linear(x, self.query, gate_index)
@@ -387,16 +408,8 @@ class ProductKeyTopKGate(_GateBase):
             if nf == 1:
                 continue
             # Factor-level importance keeps every row/column of the grid in use.
-            loss = loss + self.importance_weight * _mean_over_used_gates(
-                cv_squared(_per_gate_sum(clean.softmax(-1), gate_index, self.num_gates)),
-                gate_index,
-                self.num_gates,
-            )
+            loss = loss + self.importance_weight * self._balance(clean.softmax(-1), gate_index)
             if std is not None and kf < nf:
-                load = _per_gate_sum(
-                    smooth_load(clean, noisy, std, top, kf), gate_index, self.num_gates
-                )
-                loss = loss + self.load_weight * _mean_over_used_gates(
-                    cv_squared(load), gate_index, self.num_gates
-                )
+                load = smooth_load(clean, noisy, std, top, kf)
+                loss = loss + self.load_weight * self._balance(load, gate_index)
         return GateOutput(indices, weights, loss)
