@@ -15,7 +15,7 @@ from omegaconf import DictConfig
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, ProbabilisticActor
 from torchrl.objectives import LossModule, SACLoss
 
 from torchrl_options.data import ReservoirWriter
@@ -26,6 +26,7 @@ from torchrl_options.modules import (
     make_option_agent,
     make_option_policy,
 )
+from torchrl_options.modules.option_actor import squashed_gaussian_actor
 from torchrl_options.modules.option_selector import OptionSelector
 from torchrl_options.modules.option_state import make_option_primer
 from torchrl_options.objectives import SoftOptionCriticLoss
@@ -199,14 +200,7 @@ def _sac_actor(obs_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
         NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
     )
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
-    return ProbabilisticActor(
-        module,
-        in_keys=["loc", "scale"],
-        spec=action_spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        return_log_prob=True,
-    )
+    return squashed_gaussian_actor(module, action_spec)
 
 
 def _sac_qvalue(obs_dim: int, action_dim: int, hidden: int) -> TensorDictModule:

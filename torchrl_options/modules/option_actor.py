@@ -178,13 +178,15 @@ def squashed_gaussian_actor(
     module: TensorDictModule,
     action_spec: TensorSpec,
     *,
-    action_key: NestedKey,
-    num_options: int,
-    observation_dim: int,
+    action_key: NestedKey = "action",
+    num_options: int | None = None,
+    observation_dim: int | None = None,
 ) -> ProbabilisticActor:
     """``ProbabilisticActor`` with a ``TanhNormal`` over ``module``'s ``loc``/``scale`` (eq. 16).
 
-    Shared by :func:`make_intra_option_actor` and the modular option critic's policy head.
+    Shared by :func:`make_intra_option_actor`, the modular option critic's policy head and the
+    recipe's SAC baseline (which passes no ``num_options``). ``num_options`` and
+    ``observation_dim``, when given, are recorded on the actor for the option builders' checks.
     """
     action_dim = int(action_spec.shape[-1])
     # The env's action spec may carry the env batch dims; the squashing bounds must not.
@@ -201,6 +203,8 @@ def squashed_gaussian_actor(
         distribution_kwargs={"low": low, "high": high},
         return_log_prob=True,
     )
-    actor.num_options = num_options
-    actor.observation_dim = observation_dim
+    if num_options is not None:
+        actor.num_options = num_options
+    if observation_dim is not None:
+        actor.observation_dim = observation_dim
     return actor
