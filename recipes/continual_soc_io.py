@@ -67,8 +67,7 @@ class RunLogger:
             k: float(v) for k, v in values.items() if v is not None and math.isfinite(float(v))
         }
         for lg in self.loggers:
-            for name, value in clean.items():
-                lg.log_scalar(name, value, step=step)
+            lg.log_metrics(clean, step=step)  # one W&B row per step, not one per scalar
 
     def log_image(self, name: str, path: Path, step: int) -> None:
         if self.wandb is not None:
@@ -213,10 +212,8 @@ def continual_results(
       return before training on it minus the untrained agent's), needs no reference.
     """
     from torchrl_options.evaluation import (
-        average_performance,
+        continual_metrics,
         dm_control_return_range,
-        forgetting,
-        forward_transfer,
         normalize_returns,
         performance_matrix,
     )
@@ -224,17 +221,6 @@ def continual_results(
     low, high = dm_control_return_range(episode_steps, frame_skip)
     R_raw = performance_matrix(evaluations, tasks)
     R = normalize_returns(R_raw, low, high)
-    metrics: dict[str, Any] = {
-        "average_performance": average_performance(R),
-        "forgetting": float(forgetting(R)),
-        "forward_transfer": None,
-        "forward_transfer_zero_shot": None,
-    }
-    if initial is not None and len(tasks) > 1:
-        b = normalize_returns(np.asarray([initial[t] for t in tasks]), low, high)
-        metrics["forward_transfer_zero_shot"] = float(
-            np.mean([R[i - 1, i] - b[i] for i in range(1, len(tasks))])
-        )
     reference = load_reference_curves(list(reference_paths), tasks)
     own, ref, steps = [], [], []
     for i, task in enumerate(tasks):
@@ -245,8 +231,18 @@ def continual_results(
         own.append(normalize_returns(y, low, high))
         ref.append(normalize_returns(np.interp(x, rx, ry), low, high))
         steps.append(x)
-    if own:
-        metrics["forward_transfer"] = float(forward_transfer(own, ref, steps=steps))
+    summary = continual_metrics(R, own or None, ref or None, steps=steps or None)
+    metrics: dict[str, Any] = {
+        "average_performance": summary["average_performance"],
+        "forgetting": summary["forgetting"],
+        "forward_transfer": summary.get("forward_transfer"),  # None without reference runs
+        "forward_transfer_zero_shot": None,
+    }
+    if initial is not None and len(tasks) > 1:
+        b = normalize_returns(np.asarray([initial[t] for t in tasks]), low, high)
+        metrics["forward_transfer_zero_shot"] = float(
+            np.mean([R[i - 1, i] - b[i] for i in range(1, len(tasks))])
+        )
     per_task_final = dict(zip(tasks, R_raw[-1].tolist()))
     return {
         "R": R.tolist(),

@@ -69,9 +69,7 @@ def to_weights_only(obj: Any) -> Any:
         return tuple(to_weights_only(v) for v in obj)
     if isinstance(obj, list):
         return [to_weights_only(v) for v in obj]
-    if obj is None or isinstance(
-        obj, (bool, int, float, str, torch.Size, torch.dtype, torch.device)
-    ):
+    if obj is None or isinstance(obj, (bool, int, float, str, torch.dtype, torch.device)):
         return obj
     raise TypeError(
         f"cannot store an object of type {type(obj).__name__} in a weights_only checkpoint"
