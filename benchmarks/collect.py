@@ -6,14 +6,15 @@ Frames/s, one process, measured side by side (absolute numbers drift on shared m
 * a TorchRL ``Collector`` running a SAC actor (``ProbabilisticActor`` + ``TanhNormal``, MLP
   ``depth`` x ``num_cells``) over ``DMControlEnv`` + ``CatTensors`` + ``DoubleToFloat``, and the
   same SAC actor over the option env (+ ``InitTracker`` + option primer), which isolates the
-  policy cost;
+  policy cost, and the same SAC network built from this package's ``FastWriteModule`` and
+  ``SquashedGaussianActor`` (the tensordict plumbing the option policy uses);
 * the same ``Collector`` running the option policy (termination head, option-value critic,
   ``OptionSelector``, MoE intra-option actor with ``num_options`` gates over ``K`` experts,
   top-``k``) over the option env.
 
 Usage::
 
-    python benchmarks/collect.py            # 4 options, K=16, k=2, 256 cells, 3000 frames
+    python benchmarks/collect.py            # 4 options, K=16, k=2, 256 cells, 3000 frames x 3
     python benchmarks/collect.py --quick    # short run
 """
 
@@ -41,7 +42,11 @@ from torchrl.envs import (  # noqa: E402
 )
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal  # noqa: E402
 
-from torchrl_options.modules import make_option_agent, make_option_env  # noqa: E402
+from torchrl_options.modules import (  # noqa: E402
+    SquashedGaussianActor,
+    make_option_agent,
+    make_option_env,
+)
 from torchrl_options.modules._tdmodule import FastWriteModule  # noqa: E402
 
 # Process CPU time, not wall time: one thread, no waiting on I/O, so CPU time is the cost of
@@ -66,7 +71,12 @@ def raw_dm_control(frames: int, num_envs: int) -> float:
 
 
 def sac_actor(
-    observation_dim: int, action_spec, num_cells: int, depth: int, module_cls=TensorDictModule
+    observation_dim: int,
+    action_spec,
+    num_cells: int,
+    depth: int,
+    module_cls=TensorDictModule,
+    actor_cls=ProbabilisticActor,
 ) -> ProbabilisticActor:
     net = nn.Sequential(
         MLP(
@@ -78,7 +88,7 @@ def sac_actor(
         ),
         NormalParamExtractor(),
     )
-    return ProbabilisticActor(
+    return actor_cls(
         module_cls(net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=action_spec,
@@ -154,7 +164,7 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=2)
     parser.add_argument("--num-cells", type=int, default=256)
     parser.add_argument("--depth", type=int, default=2, help="SAC actor hidden layers")
-    parser.add_argument("--repeats", type=int, default=2, help="interleaved repetitions, best kept")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repetitions, best kept")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="600 frames, 1 repeat")
     args = parser.parse_args()
@@ -186,10 +196,12 @@ def main() -> None:
     obs_dim = specs.observation_spec["observation"].shape[-1]
     action_spec = specs.action_spec[(0,) * (specs.action_spec.ndim - 1)]
     sac = sac_actor(obs_dim, action_spec, args.num_cells, args.depth)
-    # The option heads write their outputs with FastWriteModule (skips a per-tensor
-    # importlib lookup in tensordict 0.14.3); a SAC actor built the same way shows how much of
-    # the ratio comes from that alone.
-    sac_fast = sac_actor(obs_dim, action_spec, args.num_cells, args.depth, FastWriteModule)
+    # The option policy's modules take direct paths through tensordict's bookkeeping
+    # (FastWriteModule, SquashedGaussianActor); a SAC actor built from the same two classes
+    # shows how much of the ratio comes from that alone.
+    sac_lean = sac_actor(
+        obs_dim, action_spec, args.num_cells, args.depth, FastWriteModule, SquashedGaussianActor
+    )
     agent = make_option_agent(
         specs.observation_spec["observation"],
         action_spec,
@@ -207,18 +219,21 @@ def main() -> None:
         "SAC actor, option env": lambda: collector_fps(
             option_env, sac, args.frames, args.frames_per_batch
         ),
-        "SAC actor, fast writes": lambda: collector_fps(
-            plain_env, sac_fast, args.frames, args.frames_per_batch
+        "SAC actor, our modules": lambda: collector_fps(
+            plain_env, sac_lean, args.frames, args.frames_per_batch
         ),
         "option policy": lambda: collector_fps(
             option_env, agent.policy, args.frames, args.frames_per_batch
         ),
     }
     best = dict.fromkeys(runs, 0.0)
+    pair_ratios = []  # option / SAC within each repetition: both measured under the same load
     with torch.no_grad():
         for _ in range(args.repeats):  # interleaved so that machine load hits every run alike
-            for name, run in runs.items():
-                best[name] = max(best[name], run())
+            fps = {name: run() for name, run in runs.items()}
+            pair_ratios.append(fps["option policy"] / fps["SAC actor, plain env"])
+            for name, value in fps.items():
+                best[name] = max(best[name], value)
     print(
         f"cartpole/balance, {args.num_options} options, MoE K={args.num_experts} k={args.k}, "
         f"{args.num_cells} cells, {args.num_envs} env(s), {args.frames} frames x {args.repeats}, "
@@ -231,7 +246,11 @@ def main() -> None:
         f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x   (goal >= 0.8x)"
     )
     print(f"  option / SAC (option env) {option / best['SAC actor, option env']:.2f}x")
-    print(f"  option / SAC (fast writes) {option / best['SAC actor, fast writes']:.2f}x")
+    print(
+        f"  option / SAC per repetition {', '.join(f'{r:.2f}' for r in pair_ratios)}  "
+        f"(median {float(np.median(pair_ratios)):.2f}x)"
+    )
+    print(f"  option / SAC (our modules) {option / best['SAC actor, our modules']:.2f}x")
     print(f"  option / raw dm_control   {option / best['raw dm_control']:.2f}x")
     print(
         f"  SAC    / raw dm_control   {best['SAC actor, plain env'] / best['raw dm_control']:.2f}x"

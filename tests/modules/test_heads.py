@@ -96,3 +96,14 @@ def test_critics_vmap_over_stacked_parameters_like_loss_ensembles(backbone):
 def test_bad_input_raises_naming_the_parameter(build, error, match):
     with pytest.raises(error, match=match):
         build()
+
+
+@pytest.mark.parametrize("shape", [(5,), (3, 5), (2, 3, 5)])
+def test_mlp_fast_path_equals_module_calls(shape):
+    from torchrl_options.modules.heads import _mlp_forward
+
+    head = make_option_value_critic(5, 4, num_cells=8)
+    mlp = head.module.backbone
+    x = torch.randn(shape)
+    torch.testing.assert_close(_mlp_forward(mlp, x), mlp(x))
+    torch.testing.assert_close(head.module(x), mlp(x))

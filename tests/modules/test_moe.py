@@ -54,16 +54,17 @@ def _gate_weights_by_loop(
 
 @pytest.mark.parametrize("gate", GATES)
 @pytest.mark.parametrize("num_gates", [1, 3])
-def test_output_equals_explicit_sum_of_gated_experts(gate, num_gates):
+@pytest.mark.parametrize("batch", [1, 3, 9])  # <= num_gates: per-sample weights; more: all gates
+def test_output_equals_explicit_sum_of_gated_experts(gate, num_gates, batch):
     moe = _make(gate, num_experts=12, num_gates=num_gates).eval()
-    x = torch.randn(9, 5)
-    gate_index = torch.randint(num_gates, (9,))
+    x = torch.randn(batch, 5)
+    gate_index = torch.randint(num_gates, (batch,))
     y = moe(x, gate_index if num_gates > 1 else None)
     weights = _gate_weights_by_loop(moe, x, gate_index)
     expected = torch.stack(
         [
             sum(weights[n, i] * _expert_by_loop(moe, x[n], i) for i in range(moe.num_experts))
-            for n in range(9)
+            for n in range(batch)
         ]
     )
     torch.testing.assert_close(y, expected, rtol=1e-5, atol=1e-5)
@@ -244,3 +245,26 @@ def test_no_balancing_loss_is_computed_without_grad_mode():
     assert moe.balancing_loss().item() == 0.0
     moe(torch.randn(16, 5))
     assert moe.balancing_loss().requires_grad
+
+
+@pytest.mark.parametrize("gate", ["topk", "product_key"])
+def test_no_grad_routing_equals_grad_mode_routing(gate):
+    # Without grad the top-k gate skips the (k+1)-th value the load estimate needs; the
+    # routing itself must not change.
+    moe = _make(gate, num_experts=12, num_gates=3).eval()
+    x, gate_index = torch.randn(10, 5), torch.randint(3, (10,))
+    with_grad = moe.gate(x, gate_index)
+    with torch.no_grad():
+        without = moe.gate(x, gate_index)
+        y = moe(x, gate_index)
+    assert torch.equal(with_grad.indices, without.indices)
+    torch.testing.assert_close(with_grad.weights.detach(), without.weights)
+    torch.testing.assert_close(y, moe(x, gate_index).detach())
+
+
+def test_single_sample_gate_index_is_range_checked():
+    moe = _make("topk", num_gates=3)
+    with pytest.raises(IndexError, match=r"\[0, 2\]"):
+        moe(torch.randn(1, 5), torch.tensor([3]))
+    with pytest.raises(IndexError, match=r"\[0, 2\]"):
+        moe(torch.randn(5), torch.tensor(-1))

@@ -5,9 +5,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor
+from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_options.modules import make_intra_option_actor
+from torchrl_options.modules import SquashedGaussianActor, make_intra_option_actor
 
 ACTION = Bounded(-2.0, 2.0, shape=(2,))
 
@@ -106,3 +106,41 @@ def test_actor_from_batched_env_specs_has_unbatched_bounds():
 def test_bad_input_raises_naming_the_parameter(args, kwargs, error, match):
     with pytest.raises(error, match=match):
         make_intra_option_actor(*args, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "mode", [ExplorationType.RANDOM, ExplorationType.DETERMINISTIC, None], ids=str
+)
+def test_direct_forward_matches_stock_probabilistic_actor(mode):
+    actor = make_intra_option_actor(5, ACTION, 4, num_experts=8, num_cells=16).eval()
+    assert isinstance(actor, SquashedGaussianActor)
+    dist_module = actor.module[-1]
+    stock = ProbabilisticActor(
+        actor.module[0],
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        spec=actor.spec["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs=dist_module.distribution_kwargs,
+        return_log_prob=True,
+    )
+    td = _td(16)
+    outputs = []
+    for module in (actor, stock):
+        torch.manual_seed(0)
+        if mode is None:
+            outputs.append(module(td.clone()))
+        else:
+            with set_exploration_type(mode):
+                outputs.append(module(td.clone()))
+    ours, reference = outputs
+    assert set(ours.keys()) == set(reference.keys())
+    for key in reference.keys():
+        torch.testing.assert_close(ours[key], reference[key])
+
+
+def test_tensordict_out_call_goes_through_probabilistic_actor():
+    actor = make_intra_option_actor(5, ACTION, 4, num_experts=8, num_cells=16)
+    out = TensorDict(batch_size=[8])
+    result = actor(_td(8), tensordict_out=out)
+    assert result is out and {"action", "action_log_prob"} <= set(out.keys())

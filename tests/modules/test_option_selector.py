@@ -122,3 +122,31 @@ def test_missing_keys_and_mismatched_widths_raise():
         selector(td.exclude("is_init"))
     with pytest.raises(ValueError, match="num_options=2"):
         OptionSelector(2)(td)
+
+
+def test_select_on_tensors_casts_and_squeezes_like_forward():
+    # select() is forward's tensor-level core: int32 options and [B, 1] int flags are accepted.
+    beta = [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]
+    selector = OptionSelector(3, eps_init=0.0, eps_end=0.0)
+    option, terminated = selector.select(
+        torch.tensor(Q),
+        torch.tensor(beta),
+        torch.tensor([[2], [2], [2], [1]], dtype=torch.int32),
+        torch.tensor([[0], [0], [1], [0]], dtype=torch.uint8),
+    )
+    assert option.tolist() == [2, 1, 0, 2] and option.dtype == torch.int64
+    assert terminated.tolist() == [False, True, False, True] and terminated.dtype == torch.bool
+
+
+def test_single_env_step_has_scalar_option():
+    # batch_size [] (one env, no SerialEnv): option and option_terminated are 0-dim.
+    td = TensorDict(
+        option_value=torch.tensor([0.0, 2.0]),
+        termination_prob=torch.tensor([1.0, 1.0]),
+        option=torch.tensor(0),
+        is_init=torch.tensor([False]),
+        batch_size=[],
+    )
+    out = OptionSelector(2, eps_init=0.0, eps_end=0.0)(td)
+    assert out["option"].shape == () and int(out["option"]) == 1
+    assert out["option_terminated"].shape == () and bool(out["option_terminated"])

@@ -20,7 +20,12 @@ from torchrl_options.modules.modular import (
     make_modular_option_heads,
 )
 from torchrl_options.modules.moe import MixtureOfExperts, moe_balancing_loss, moe_expert_usage
-from torchrl_options.modules.option_actor import IntraOptionPolicyNet, make_intra_option_actor
+from torchrl_options.modules.option_actor import (
+    IntraOptionPolicyNet,
+    SquashedGaussianActor,
+    make_intra_option_actor,
+    squashed_gaussian_actor,
+)
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
 from torchrl_options.modules.option_selector import OptionSelector, epsilon_greedy_probs
 from torchrl_options.modules.option_state import (
@@ -58,6 +63,8 @@ __all__ = [
     "epsilon_greedy_probs",
     "expert_usage_per_option",
     "make_intra_option_actor",
+    "squashed_gaussian_actor",
+    "SquashedGaussianActor",
     "make_intra_option_critic",
     "make_modular_option_heads",
     "make_option_agent",

@@ -146,15 +146,20 @@ class _GateBase(nn.Module):
     ) -> torch.Tensor:
         """``x[n] @ weight[gate_index[n]]`` for ``weight`` of shape ``[G, in, E]``.
 
-        One gate: a plain matmul. Several gates: all gates' outputs in one einsum, then the
-        row of each sample's gate is gathered (``G`` is the number of options/components,
-        small, so this beats materialising a per-sample weight copy of size ``N * in * E``).
+        One gate: a plain matmul. At most ``G`` samples (e.g. one env stepping): each sample's
+        weight is gathered and applied with one ``bmm``. More samples: all gates' outputs in one
+        broadcast matmul, then the row of each sample's gate is gathered (``G`` is the number of
+        options/components, small, so this beats copying ``N`` weights of size ``in * E``).
+        ``torch.matmul`` rather than ``einsum``: same kernel, a third of the dispatch cost at
+        batch 1.
         """
         if self.num_gates == 1:
             return x @ weight[0]
-        all_gates = torch.einsum("ni,gie->nge", x, weight)
-        index = gate_index.view(-1, 1, 1).expand(-1, 1, weight.shape[-1])
-        return all_gates.gather(1, index).squeeze(1)
+        if x.shape[0] <= self.num_gates:
+            return torch.bmm(x.unsqueeze(1), weight.index_select(0, gate_index)).squeeze(1)
+        all_gates = torch.matmul(x, weight)  # [G, N, E]
+        index = gate_index.view(1, -1, 1).expand(1, -1, weight.shape[-1])
+        return all_gates.gather(0, index).squeeze(0)
 
     def _add_noise(
         self,
@@ -270,16 +275,17 @@ class NoisyTopKGate(_NoisyTopKBase):
     def forward(self, x: torch.Tensor, gate_index: torch.Tensor) -> GateOutput:
         clean = self._per_sample_linear(x, self.weight, gate_index)
         noisy, noise_std = self._add_noise(x, clean, self.noise_weight, gate_index)
+        if not torch.is_grad_enabled():
+            # Nothing to train (e.g. collection): no load estimate, so no (k+1)-th value.
+            top_values, indices = noisy.topk(self.k, dim=-1)
+            return GateOutput(indices, top_values.softmax(-1), clean.new_zeros(()))
         top_count = min(self.k + 1, self.num_experts)
         top_values, top_indices = noisy.topk(top_count, dim=-1)
         indices = top_indices[:, : self.k]
         weights = top_values[:, : self.k].softmax(-1)
-        if torch.is_grad_enabled():
-            loss = self._balancing_loss(
-                clean, noisy, noise_std, top_values, indices, weights, gate_index
-            )
-        else:  # nothing to train (e.g. collection): skip the O(N K) load estimate
-            loss = clean.new_zeros(())
+        loss = self._balancing_loss(
+            clean, noisy, noise_std, top_values, indices, weights, gate_index
+        )
         return GateOutput(indices, weights, loss)
 
     def _balancing_loss(
@@ -375,9 +381,7 @@ class ProductKeyTopKGate(_NoisyTopKBase):
             self.register_parameter("noise2", None)
 
     def _factor_scores(self, x, q, keys, noise_weight, gate_index):
-        clean = (
-            torch.einsum("nd,nde->ne", q, keys[gate_index]) if self.num_gates > 1 else q @ keys[0]
-        )
+        clean = self._per_sample_linear(q, keys, gate_index)
         noisy, std = self._add_noise(x, clean, noise_weight, gate_index)
         return clean, noisy, std
 

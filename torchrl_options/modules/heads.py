@@ -13,6 +13,7 @@ import logging
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
@@ -110,10 +111,37 @@ class OptionHeadNet(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1)
-        out = self.backbone(x)
-        if self.backbone_kind != "mlp":
-            out = out.squeeze(-1)  # [*B, n, 1] -> [*B, n]
-        return self.output_activation(out)
+        if self.backbone_kind == "mlp":
+            out = _mlp_forward(self.backbone, x)
+        else:
+            out = self.backbone(x).squeeze(-1)  # [*B, n, 1] -> [*B, n]
+        activation = self.output_activation
+        if isinstance(activation, nn.Identity):
+            return out
+        if isinstance(activation, nn.Sigmoid):
+            return torch.sigmoid(out)
+        return activation(out)
+
+
+def _mlp_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``mlp(x)`` for a torchrl ``MLP`` of ``Linear``/``ReLU`` layers, without a module call per layer.
+
+    Why: at batch 1 (a collector stepping one env) the six ``nn.Module`` calls of a 2-layer MLP
+    cost a third of its forward. Parameters are read from the layers at every call, so
+    ``functional_call`` / ``TensorDict.to_module`` (the loss's critic ensembles) still apply;
+    layers of any other type are called as modules.
+    """
+    vector = x.dim() == 1  # one env stepping: F.linear reshapes 1-d inputs at every layer
+    if vector:
+        x = x.unsqueeze(0)
+    for layer in mlp:
+        if isinstance(layer, nn.Linear):
+            x = F.linear(x, layer.weight, layer.bias)
+        elif isinstance(layer, nn.ReLU):
+            x = torch.relu(x)
+        else:
+            x = layer(x)
+    return x.squeeze(0) if vector else x
 
 
 def _head_module(

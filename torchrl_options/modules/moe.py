@@ -194,13 +194,19 @@ class MixtureOfExperts(nn.Module):
         else:
             if gate_index.shape != batch_shape and gate_index.shape == (*batch_shape, 1):
                 gate_index = gate_index.squeeze(-1)  # accept [*B, 1] option tensors too
-            gate_index = gate_index.long().expand(batch_shape)
+            if gate_index.dtype != torch.int64:
+                gate_index = gate_index.long()
+            if gate_index.shape != batch_shape:
+                gate_index = gate_index.expand(batch_shape)
             if (
                 not torch.compiler.is_compiling()
                 and not _is_functorch_batched(gate_index)
                 and gate_index.numel()
             ):
-                low, high = int(gate_index.min()), int(gate_index.max())
+                if gate_index.numel() == 1:  # one env stepping: one op, not four
+                    low = high = int(gate_index)
+                else:
+                    low, high = int(gate_index.min()), int(gate_index.max())
                 if low < 0 or high >= self.num_gates:
                     raise IndexError(
                         f"gate_index (option) must be in [0, num_gates - 1] = [0, {self.num_gates - 1}], "
@@ -224,7 +230,9 @@ class MixtureOfExperts(nn.Module):
         gate_index, gate_input = self._check_inputs(x, gate_index, gate_input)
         batch_shape = x.shape[:-1]
         flat_x = x.reshape(-1, self.in_features)
-        flat_gate_input = gate_input.reshape(-1, self.gate_in_features)
+        flat_gate_input = (
+            flat_x if gate_input is x else gate_input.reshape(-1, self.gate_in_features)
+        )
         flat_index = gate_index.reshape(-1)
         routing: GateOutput = self.gate(flat_gate_input, flat_index)
         if routing.indices is None:
@@ -235,7 +243,7 @@ class MixtureOfExperts(nn.Module):
             out = torch.einsum("ne,neo->no", full, self.experts.forward_all(flat_x))
         else:
             selected = self.experts.forward_selected(flat_x, routing.indices)  # [N, k, out]
-            out = (routing.weights.unsqueeze(-1) * selected).sum(1)
+            out = torch.bmm(routing.weights.unsqueeze(1), selected).squeeze(1)
         if not _is_functorch_batched(flat_x) and not _is_functorch_batched(routing.weights):
             self._record(routing, flat_index)
         return out.reshape(*batch_shape, self.out_features)
@@ -244,8 +252,7 @@ class MixtureOfExperts(nn.Module):
         # Keep references only: the usage table is built when asked for (expert_usage), so
         # collection pays nothing for statistics nobody reads.
         self._last_balancing_loss = routing.balancing_loss
-        indices = None if routing.indices is None else routing.indices.detach()
-        self._last_routing = (indices, routing.weights.detach(), gate_index.detach())
+        self._last_routing = (_detached(routing.indices), _detached(routing.weights), gate_index)
         self._last_usage = None
 
     def balancing_loss(self) -> torch.Tensor:
@@ -283,6 +290,11 @@ class MixtureOfExperts(nn.Module):
 
     def extra_repr(self) -> str:
         return f"gate={self.gate_kind!r}, k={self.k}, num_gates={self.num_gates}, dispatch={self.dispatch!r}"
+
+
+def _detached(tensor: torch.Tensor | None) -> torch.Tensor | None:
+    # No-grad tensors (collection) are kept as they are: one dispatcher call less each.
+    return tensor.detach() if tensor is not None and tensor.requires_grad else tensor
 
 
 def moe_balancing_loss(module: nn.Module) -> torch.Tensor:

@@ -161,6 +161,46 @@ class OptionSelector(EGreedyModule):
         """``pi_Omega(.|s)`` at the current epsilon, see :func:`epsilon_greedy_probs`."""
         return epsilon_greedy_probs(option_value, self.eps)
 
+    def select(
+        self,
+        option_value: torch.Tensor,
+        termination_prob: torch.Tensor,
+        prev_option: torch.Tensor,
+        is_init: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The call-and-return step on tensors: ``(option [*B] int64, terminated [*B] bool)``.
+
+        Args:
+            option_value: ``Q_psi(s_t, .)``, ``[*B, n]``.
+            termination_prob: ``beta(s_t)``, ``[*B, n]``.
+            prev_option: ``w_{t-1}``, ``[*B]`` or ``[*B, 1]``.
+            is_init: first step of an episode, ``[*B]`` or ``[*B, 1]``.
+        """
+        n = option_value.shape[-1]
+        batch_shape = option_value.shape[:-1]
+        # reshape/cast only when needed: each is a dispatcher call at batch 1.
+        if prev_option.shape != batch_shape:
+            prev_option = prev_option.reshape(batch_shape)
+        if prev_option.dtype != torch.int64:
+            prev_option = prev_option.long()
+        if is_init.shape != batch_shape:
+            is_init = is_init.reshape(batch_shape)
+        if is_init.dtype != torch.bool:
+            is_init = is_init.bool()
+        beta_prev = termination_prob.gather(-1, prev_option.unsqueeze(-1)).squeeze(-1)
+        greedy = option_value.argmax(-1)
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            # *_like draws: same numbers as torch.rand(batch_shape), no size/device parsing.
+            terminated = torch.rand_like(beta_prev) < beta_prev
+            explore = torch.rand_like(beta_prev) < self.eps
+            candidate = torch.where(explore, torch.randint_like(greedy, n), greedy)
+        else:
+            terminated = beta_prev > 0.5
+            candidate = greedy
+        option = torch.where(terminated | is_init, candidate, prev_option)
+        # On bools ``a > b`` is ``a & ~b``: an option does not "terminate" at an episode start.
+        return option, terminated > is_init
+
     def _get(self, tensordict: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
@@ -186,21 +226,7 @@ class OptionSelector(EGreedyModule):
                 f"OptionSelector(num_options={self.num_options}) got {self.option_value_key!r} with {n} and "
                 f"{self.termination_key!r} with {termination_prob.shape[-1]} options."
             )
-        batch_shape = option_value.shape[:-1]
-        prev_option = prev_option.reshape(batch_shape).long()
-        is_init = is_init.reshape(batch_shape).bool()
-        beta_prev = termination_prob.gather(-1, prev_option.unsqueeze(-1)).squeeze(-1)
-        greedy = option_value.argmax(-1)
-        if exploration_type() in (ExplorationType.RANDOM, None):
-            terminated = torch.rand(batch_shape, device=beta_prev.device) < beta_prev
-            explore = torch.rand(batch_shape, device=greedy.device) < self.eps
-            random_option = torch.randint(n, batch_shape, device=greedy.device)
-            candidate = torch.where(explore, random_option, greedy)
-        else:
-            terminated = beta_prev > 0.5
-            candidate = greedy
-        terminated = terminated & ~is_init
-        option = torch.where(terminated | is_init, candidate, prev_option)
+        option, terminated = self.select(option_value, termination_prob, prev_option, is_init)
         tensordict.set(self.option_key, option)
         tensordict.set(self.terminated_key, terminated)
         return tensordict
