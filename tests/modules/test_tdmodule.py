@@ -92,3 +92,24 @@ def test_not_inplace_returns_a_new_tensordict_like_the_parent():
     td = _td()
     out = module(td)
     assert out is not td and set(out.keys()) == {"y"} and "y" not in td.keys()
+
+
+def test_mapping_and_empty_outputs_are_handled_like_tensordict_module():
+    class DictOut(nn.Module):
+        def forward(self, x):
+            return {"b": x * 2, ("n", "a"): x + 1}
+
+    td = _td()
+    for cls in (FastWriteModule, TensorDictModule):
+        out = cls(DictOut(), in_keys=["x"], out_keys=[("n", "a"), "b"])(td.clone())
+        torch.testing.assert_close(out["n", "a"], td["x"] + 1)
+        torch.testing.assert_close(out["b"], td["x"] * 2)
+
+    class Nothing(nn.Module):
+        def forward(self, x):
+            return None
+
+    assert set(FastWriteModule(Nothing(), in_keys=["x"], out_keys=[])(td.clone()).keys()) == {
+        "x",
+        "nested",
+    }

@@ -24,7 +24,7 @@ from textwrap import indent
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, skip_existing
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key_list
 
 __all__ = ["FastWriteModule", "is_direct_call", "call_parent_forward"]
 
@@ -81,7 +81,14 @@ class FastWriteModule(TensorDictModule):
             raise err from RuntimeError(
                 f"FastWriteModule failed with operation\n{indent(str(self.module), '    ')}\n    {keys}."
             )
-        if not isinstance(out, tuple):
+        if out is None:
+            out = ()
+        elif isinstance(out, (dict, TensorDictBase)) and all(key in out for key in self.out_keys):
+            # a mapping from out_keys to values, as TensorDictModule accepts it
+            if isinstance(out, dict):
+                out = dict(zip(unravel_key_list(list(out.keys())), out.values()))
+            out = tuple(out.get(key) for key in self.out_keys)
+        elif not isinstance(out, tuple):
             out = (out,)
         return self._write_to_tensordict(tensordict, list(out))
 

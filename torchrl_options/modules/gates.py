@@ -176,7 +176,7 @@ class _GateBase(nn.Module):
         if noise_weight is None or not self.training:
             return clean, None
         noise_std = F.softplus(self._per_sample_linear(x, noise_weight, gate_index)) + 1e-2
-        return clean + torch.randn_like(clean) * noise_std, noise_std
+        return torch.addcmul(clean, torch.randn_like(clean), noise_std), noise_std
 
     def _balance(self, per_sample: torch.Tensor, gate_index: torch.Tensor) -> torch.Tensor:
         """cv² over experts of ``per_sample [N, E]`` summed per gate, averaged over the gates in use."""
