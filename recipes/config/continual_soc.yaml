@@ -1,4 +1,4 @@
-# Default continual run: finishes on a 2-core CPU in about 10 minutes and visibly learns.
+# Default continual run: finishes on a 2-core CPU in about 6 minutes and visibly learns.
 # Every key can be overridden on the command line: python recipes/continual_soc.py algo=sac seed=1
 # Other configs: --config-name benchmark (the real comparison), --config-name paper (GPU / cluster).
 
