@@ -1,4 +1,4 @@
-"""Spec checks shared by the option heads: turn specs into widths, fail early with clear errors."""
+"""Argument and spec checks shared by the modules: turn specs into widths, fail early with clear errors."""
 
 from __future__ import annotations
 
@@ -6,7 +6,14 @@ import torch
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec
 
-__all__ = ["feature_dim", "check_action_spec"]
+__all__ = ["feature_dim", "check_action_spec", "check_positive_int"]
+
+
+def check_positive_int(name: str, value) -> int:
+    """Returns ``value`` if it is an int >= 1 (not a bool), else raises naming ``name``."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+    return value
 
 
 def feature_dim(spec: TensorSpec | int, key: NestedKey, name: str) -> int:

@@ -11,6 +11,8 @@ import math
 import torch
 from torch import nn
 
+from torchrl_options.modules._specs import check_positive_int
+
 __all__ = ["ExpertBank"]
 
 
@@ -88,8 +90,7 @@ class ExpertBank(nn.Module):
             ("num_experts", num_experts),
             ("hidden_features", hidden_features),
         ):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+            check_positive_int(name, value)
         self.in_features = in_features
         self.out_features = out_features
         self.num_experts = num_experts

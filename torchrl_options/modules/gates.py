@@ -26,6 +26,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from torchrl_options.modules._specs import check_positive_int
+
 __all__ = [
     "GateOutput",
     "SoftmaxGate",
@@ -131,15 +133,9 @@ class _GateBase(nn.Module):
 
     def __init__(self, in_features: int, num_experts: int, num_gates: int) -> None:
         super().__init__()
-        if not isinstance(in_features, int) or in_features < 1:
-            raise ValueError(f"in_features must be a positive int, got {in_features!r}.")
-        if not isinstance(num_experts, int) or num_experts < 1:
-            raise ValueError(f"num_experts must be an int >= 1, got {num_experts!r}.")
-        if not isinstance(num_gates, int) or num_gates < 1:
-            raise ValueError(f"num_gates must be an int >= 1, got {num_gates!r}.")
-        self.in_features = in_features
-        self.num_experts = num_experts
-        self.num_gates = num_gates
+        self.in_features = check_positive_int("in_features", in_features)
+        self.num_experts = check_positive_int("num_experts", num_experts)
+        self.num_gates = check_positive_int("num_gates", num_gates)
 
     def _per_sample_linear(
         self, x: torch.Tensor, weight: torch.Tensor, gate_index: torch.Tensor

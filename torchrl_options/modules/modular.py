@@ -26,7 +26,7 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor
 
-from torchrl_options.modules._specs import check_action_spec, feature_dim
+from torchrl_options.modules._specs import check_action_spec, check_positive_int, feature_dim
 from torchrl_options.modules._tdmodule import FastWriteModule
 from torchrl_options.modules.moe import MixtureOfExperts
 from torchrl_options.modules.option_actor import squashed_gaussian_actor
@@ -172,11 +172,9 @@ class ModularOptionCritic(nn.Module):
             )
         if sharing not in ("components", "options", "none"):
             raise ValueError(f"sharing must be 'components', 'options' or 'none', got {sharing!r}.")
-        if not isinstance(num_layers, int) or num_layers < 1:
-            raise ValueError(f"num_layers must be an int >= 1, got {num_layers!r}.")
         self.components = components
         self.sharing = sharing
-        self.num_layers = num_layers
+        self.num_layers = check_positive_int("num_layers", num_layers)
         gates = {"option_value": 1, "policy": num_options, "termination": num_options}
         outs = {"option_value": num_options, "policy": 2 * action_dim, "termination": 1}
         self.gates_per_component = {c: gates[c] for c in components}

@@ -14,6 +14,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from torchrl_options.modules._specs import check_positive_int
 from torchrl_options.modules.experts import ExpertBank
 from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, ProductKeyTopKGate, SoftmaxGate
 
@@ -104,8 +105,7 @@ class MixtureOfExperts(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(num_experts, int) or isinstance(num_experts, bool) or num_experts < 1:
-            raise ValueError(f"num_experts must be an int >= 1, got {num_experts!r}.")
+        check_positive_int("num_experts", num_experts)
         if k is not None and (
             not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= num_experts
         ):

@@ -14,6 +14,7 @@ import math
 import torch
 from torch import nn
 
+from torchrl_options.modules._specs import check_positive_int
 from torchrl_options.modules.moe import MixtureOfExperts
 
 __all__ = ["OptionwiseMLP", "OptionMoE", "check_num_options"]
@@ -23,9 +24,7 @@ logger = logging.getLogger(__name__)
 
 def check_num_options(num_options: int) -> int:
     """Validates ``num_options`` (an int >= 1) and returns it."""
-    if not isinstance(num_options, int) or isinstance(num_options, bool) or num_options < 1:
-        raise ValueError(f"num_options must be an int >= 1, got {num_options!r}.")
-    return num_options
+    return check_positive_int("num_options", num_options)
 
 
 def _gather_option(out: torch.Tensor, option: torch.Tensor) -> torch.Tensor:

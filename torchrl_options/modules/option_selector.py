@@ -19,6 +19,7 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
+from torchrl_options.modules._specs import check_positive_int
 from torchrl_options.modules.option_networks import check_num_options
 from torchrl_options.modules.option_state import make_option_primer
 
@@ -126,10 +127,7 @@ class OptionSelector(EGreedyModule):
             raise ValueError(
                 f"eps_end must be <= eps_init (epsilon is annealed down), got {eps_end} > {eps_init}."
             )
-        if not isinstance(annealing_num_steps, int) or annealing_num_steps < 1:
-            raise ValueError(
-                f"annealing_num_steps must be an int >= 1, got {annealing_num_steps!r}."
-            )
+        check_positive_int("annealing_num_steps", annealing_num_steps)
         spec = Categorical(num_options, shape=(), dtype=torch.int64)
         super().__init__(
             spec, eps_init, eps_end, annealing_num_steps, action_key=option_key, device=device

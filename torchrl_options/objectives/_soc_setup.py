@@ -18,6 +18,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data.tensor_specs import Composite, TensorSpec
 
+from torchrl_options.modules._specs import check_positive_int
+
 __all__ = [
     "check_arguments",
     "parse_epsilon",
@@ -53,9 +55,8 @@ def check_arguments(
     termination_reg: float,
 ) -> None:
     """Raises ``ValueError`` naming the bad constructor argument and the accepted values."""
-    for name, value in (("num_options", num_options), ("num_qvalue_nets", num_qvalue_nets)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+    check_positive_int("num_options", num_options)
+    check_positive_int("num_qvalue_nets", num_qvalue_nets)
     if loss_function not in ("l2", "smooth_l1", "l1"):
         raise ValueError(f"loss_function must be 'l2', 'smooth_l1' or 'l1', got {loss_function!r}.")
     if reduction not in ("mean", "sum"):
