@@ -24,6 +24,7 @@ from torchrl_options.modules.option_actor import (
     IntraOptionPolicyNet,
     SquashedGaussianActor,
     make_intra_option_actor,
+    option_actor_from_net,
     squashed_gaussian_actor,
 )
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
@@ -64,6 +65,7 @@ __all__ = [
     "expert_usage_per_option",
     "make_intra_option_actor",
     "squashed_gaussian_actor",
+    "option_actor_from_net",
     "SquashedGaussianActor",
     "make_intra_option_critic",
     "make_modular_option_heads",

@@ -145,11 +145,20 @@ def _mlp_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
 
 
 def _head_module(
-    net: OptionHeadNet, in_keys: list[NestedKey], out_key: NestedKey
+    net: nn.Module, in_keys: list[NestedKey], out_key: NestedKey, num_options: int
 ) -> TensorDictModule:
+    """A head's ``TensorDictModule``, carrying ``num_options`` for the policy builders' checks
+    (also used for the modular option critic's heads)."""
     module = FastWriteModule(net, in_keys=in_keys, out_keys=[out_key])
-    module.num_options = net.num_options
+    module.num_options = num_options
     return module
+
+
+def _build_head(
+    in_features: int, num_options: int, in_keys: list[NestedKey], out_key: NestedKey, **net_kwargs
+) -> TensorDictModule:
+    net = OptionHeadNet(in_features, num_options, **net_kwargs)
+    return _head_module(net, in_keys, out_key, num_options)
 
 
 def make_termination_head(
@@ -175,17 +184,17 @@ def make_termination_head(
         >>> beta.shape, bool(((beta > 0) & (beta < 1)).all())
         (torch.Size([3, 4]), True)
     """
-    observation_dim = feature_dim(observation_spec, observation_key, "observation_spec")
-    net = OptionHeadNet(
-        observation_dim,
+    return _build_head(
+        feature_dim(observation_spec, observation_key, "observation_spec"),
         num_options,
+        [observation_key],
+        termination_key,
         backbone=backbone,
         num_cells=num_cells,
         depth=depth,
         output_activation=nn.Sigmoid,
         **net_kwargs,
     )
-    return _head_module(net, [observation_key], termination_key)
 
 
 def make_option_value_critic(
@@ -210,16 +219,16 @@ def make_option_value_critic(
         >>> critic(TensorDict(observation=torch.randn(3, 5), batch_size=[3]))["option_value"].shape
         torch.Size([3, 4])
     """
-    observation_dim = feature_dim(observation_spec, observation_key, "observation_spec")
-    net = OptionHeadNet(
-        observation_dim,
+    return _build_head(
+        feature_dim(observation_spec, observation_key, "observation_spec"),
         num_options,
+        [observation_key],
+        option_value_key,
         backbone=backbone,
         num_cells=num_cells,
         depth=depth,
         **net_kwargs,
     )
-    return _head_module(net, [observation_key], option_value_key)
 
 
 def make_intra_option_critic(
@@ -251,12 +260,13 @@ def make_intra_option_critic(
         action_dim = feature_dim(action_spec, action_key, "action_spec")
     else:
         action_dim = int(check_action_spec(action_spec).shape[-1])
-    net = OptionHeadNet(
+    return _build_head(
         observation_dim + action_dim,
         num_options,
+        [observation_key, action_key],
+        intra_option_value_key,
         backbone=backbone,
         num_cells=num_cells,
         depth=depth,
         **net_kwargs,
     )
-    return _head_module(net, [observation_key, action_key], intra_option_value_key)

@@ -27,9 +27,9 @@ from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor
 
 from torchrl_options.modules._specs import check_action_spec, check_positive_int, feature_dim
-from torchrl_options.modules._tdmodule import FastWriteModule
+from torchrl_options.modules.heads import _head_module
 from torchrl_options.modules.moe import MixtureOfExperts
-from torchrl_options.modules.option_actor import squashed_gaussian_actor
+from torchrl_options.modules.option_actor import option_actor_from_net
 from torchrl_options.modules.option_networks import OptionwiseMLP, check_num_options
 
 __all__ = ["ModularOptionCritic", "ModularOptionHeads", "make_modular_option_heads", "COMPONENTS"]
@@ -302,24 +302,21 @@ def make_modular_option_heads(
     )
     actor = termination = option_value = None
     if "policy" in network.components:
-        module = FastWriteModule(
-            network.nets["policy"], in_keys=[observation_key, option_key], out_keys=["loc", "scale"]
-        )
-        actor = squashed_gaussian_actor(
-            module,
+        actor = option_actor_from_net(
+            network.nets["policy"],
             action_spec,
+            num_options,
+            observation_dim,
+            observation_key=observation_key,
+            option_key=option_key,
             action_key=action_key,
-            num_options=num_options,
-            observation_dim=observation_dim,
         )
     if "termination" in network.components:
-        termination = FastWriteModule(
-            network.nets["termination"], in_keys=[observation_key], out_keys=[termination_key]
+        termination = _head_module(
+            network.nets["termination"], [observation_key], termination_key, num_options
         )
-        termination.num_options = num_options
     if "option_value" in network.components:
-        option_value = FastWriteModule(
-            network.nets["option_value"], in_keys=[observation_key], out_keys=[option_value_key]
+        option_value = _head_module(
+            network.nets["option_value"], [observation_key], option_value_key, num_options
         )
-        option_value.num_options = num_options
     return ModularOptionHeads(network, actor, termination, option_value)

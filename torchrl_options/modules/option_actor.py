@@ -36,6 +36,7 @@ __all__ = [
     "IntraOptionPolicyNet",
     "SquashedGaussianActor",
     "make_intra_option_actor",
+    "option_actor_from_net",
     "squashed_gaussian_actor",
 ]
 
@@ -222,6 +223,31 @@ def make_intra_option_actor(
         noisy_gating=noisy_gating,
         moe_kwargs=moe_kwargs,
     )
+    return option_actor_from_net(
+        net,
+        action_spec,
+        num_options,
+        observation_dim,
+        observation_key=observation_key,
+        option_key=option_key,
+        action_key=action_key,
+    )
+
+
+def option_actor_from_net(
+    net: nn.Module,
+    action_spec: TensorSpec,
+    num_options: int,
+    observation_dim: int,
+    *,
+    observation_key: NestedKey = "observation",
+    option_key: NestedKey = "option",
+    action_key: NestedKey = "action",
+) -> SquashedGaussianActor:
+    """The intra-option actor around ``net: (observation, option) -> (loc, scale)``.
+
+    Shared by :func:`make_intra_option_actor` and the modular option critic's policy head.
+    """
     module = FastWriteModule(net, in_keys=[observation_key, option_key], out_keys=["loc", "scale"])
     return squashed_gaussian_actor(
         module,
