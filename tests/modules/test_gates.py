@@ -5,14 +5,8 @@ import math
 import pytest
 import torch
 
-from torchrl_options.modules.gates import (
-    NoisyTopKGate,
-    ProductKeyTopKGate,
-    SoftmaxGate,
-    _factor,
-    cv_squared,
-    smooth_load,
-)
+from torchrl_options.modules.gates import NoisyTopKGate, SoftmaxGate, cv_squared, smooth_load
+from torchrl_options.modules.product_key_gate import ProductKeyTopKGate, _factor
 
 
 def _phi(z: float) -> float:

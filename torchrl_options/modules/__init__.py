@@ -7,7 +7,7 @@ from torchrl_options.modules.builder import (
     make_option_policy,
 )
 from torchrl_options.modules.experts import ExpertBank
-from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, ProductKeyTopKGate, SoftmaxGate
+from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, SoftmaxGate
 from torchrl_options.modules.heads import (
     OptionHeadNet,
     make_intra_option_critic,
@@ -41,6 +41,7 @@ from torchrl_options.modules.option_stats import (
     option_termination_rate,
     option_usage,
 )
+from torchrl_options.modules.product_key_gate import ProductKeyTopKGate
 
 __all__ = [
     "ExpertBank",

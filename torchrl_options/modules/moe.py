@@ -16,7 +16,8 @@ from torch import nn
 
 from torchrl_options.modules._specs import check_positive_int
 from torchrl_options.modules.experts import ExpertBank
-from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, ProductKeyTopKGate, SoftmaxGate
+from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, SoftmaxGate
+from torchrl_options.modules.product_key_gate import ProductKeyTopKGate
 
 __all__ = ["MixtureOfExperts", "moe_balancing_loss", "moe_expert_usage"]
 
