@@ -245,3 +245,34 @@ def test_collector_auto_registers_init_tracker_and_option_primer():
     collector.shutdown()
     assert data["option"].shape == (2, 6) and data["is_init"][:, 0].all()
     assert (data["next", "option"] == data["option"]).all()
+
+
+def test_compiled_policy_matches_eager_and_follows_the_exploration_mode():
+    # torch.compile's guards must see the exploration type that the selector and the actor
+    # read in Python: alternating RANDOM and DETERMINISTIC calls on one compiled policy give
+    # the eager outputs. backend="eager" checks dynamo's capture and guards without a C++
+    # toolchain; its random ops draw from the same generator as eager mode.
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    agent = make_option_agent(5, Bounded(-1.0, 1.0, shape=(1,)), 4, num_cells=32)
+    agent.policy.eval()
+    compiled = torch.compile(agent.policy, backend="eager")
+    td = TensorDict(
+        observation=torch.randn(3, 5),
+        option=torch.tensor([0, 1, 2]),
+        is_init=torch.tensor([[True], [False], [False]]),
+        batch_size=[3],
+    )
+    actions = {}
+    with torch.no_grad():
+        for mode in [ExplorationType.RANDOM, ExplorationType.DETERMINISTIC] * 2:
+            with set_exploration_type(mode):
+                torch.manual_seed(0)
+                eager = agent.policy(td.clone())
+                torch.manual_seed(0)
+                out = compiled(td.clone())
+            for key in ("option", "option_terminated", "action", "action_log_prob"):
+                assert torch.equal(out[key], eager[key]), (mode, key)
+            actions[mode] = out["action"]
+    assert not torch.equal(actions[ExplorationType.RANDOM], actions[ExplorationType.DETERMINISTIC])
