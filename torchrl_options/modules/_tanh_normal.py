@@ -2,16 +2,18 @@
 
 Why: building a ``TanhNormal`` (a ``TransformedDistribution`` of an ``Independent(Normal)``
 with ``SafeTanhTransform`` + ``AffineTransform``) and going through tensordict's sampling
-dispatch costs ~300 us per call at batch 1, more than the MoE network that produced
-``loc``/``scale``; the same sample and log-probability are ~20 tensor ops. The formulas below
-are those of torchrl 0.14.1's ``TanhNormal`` (``safe_tanh=True``, ``tanh_loc=False``):
+dispatch costs ~150 us per call at batch 1 in a tight loop (more in a collector, where caches
+are cold after each env step), more than the MoE network that produced ``loc``/``scale``; the
+same sample and log-probability are ~20 tensor ops (~30 us). The formulas are
+those of torchrl 0.14.1's ``TanhNormal`` (``safe_tanh=True``, ``tanh_loc=False``), with
+``mid = (high + low) / 2`` and ``half = (high - low) / 2``:
 
-* ``RANDOM``: ``u = loc + eps * scale`` with ``eps ~ N(0, 1)`` drawn like ``Normal.rsample``
-  (same generator stream, so the same action bit for bit), ``action = mid + half * safetanh(u)``
-  and the log-probability scored at the pre-tanh draw ``u`` (as ``SafeProbabilisticModule``
-  does through ``sample_and_log_prob``);
-* ``DETERMINISTIC``: ``action = mid + half * safetanh(loc)`` (``TanhNormal.deterministic_sample``)
-  scored at ``atanh`` of the clamped squashed value (as ``dist.log_prob(action)`` does).
+* ``RANDOM``: ``u = loc + eps * scale`` with ``eps`` drawn as ``Normal.rsample`` draws it
+  (``empty(shape).normal_()``: the same generator stream, so the same action bit for bit),
+  ``action = mid + half * safetanh(u)``, scored at the pre-tanh draw ``u`` (as torchrl's
+  ``SafeProbabilisticModule`` does through ``sample_and_log_prob``);
+* ``DETERMINISTIC``: ``action = mid + half * safetanh(loc)`` (``deterministic_sample``), scored at
+  ``u = safeatanh((action - mid) / half)``, the inverse ``dist.log_prob(action)`` takes.
 
 ``log pi(a) = sum_i [log N(u_i; loc_i, scale_i) - log(1 - tanh(u_i)^2) - log half_i]`` with
 ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))``.
@@ -25,30 +27,129 @@ from numbers import Number
 import torch
 import torch.distributions as D
 import torch.nn.functional as F
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType
+from torch.nn.modules import module as _nn_module
 from torchrl.modules import TanhNormal
 from torchrl.modules.distributions.utils import safeatanh_noeps, safetanh_noeps
 
-__all__ = ["direct_tanh_normal_bounds", "sample_tanh_normal"]
+__all__ = ["DirectTanhNormal"]
 
-# TanhNormal keyword arguments that the direct path reproduces, with the values it supports.
-_SUPPORTED_KWARGS = {"low", "high", "upscale", "tanh_loc", "safe_tanh", "event_dims"}
+# TanhNormal keyword arguments the direct path knows; their values are checked in _applies.
+_KNOWN_KWARGS = {"low", "high", "upscale", "tanh_loc", "safe_tanh", "event_dims"}
+_MODES = (InteractionType.RANDOM, InteractionType.DETERMINISTIC)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
 
 
-def direct_tanh_normal_bounds(dist_module) -> tuple | None:
-    """``(low, high)`` when ``dist_module`` samples a ``TanhNormal`` the direct path reproduces.
+class DirectTanhNormal:
+    """Samples a ``SafeProbabilisticModule``'s ``TanhNormal`` in closed form, where it can.
 
-    ``None`` (use the distribution) for any other distribution class or keyword, multiple
-    samples, generators, hooks on the module (``safe=True`` projection is one), or when
-    ``torch.distributions`` argument validation is switched on.
+    Calling it returns ``(action, log_prob)`` or ``None`` when the call needs torchrl's own
+    path: another distribution, ``TanhNormal`` options other than ``low``/``high``,
+    ``num_samples``, a generator, forward hooks (``safe=True`` projection is one, global hooks
+    count), ``torch.distributions`` argument validation, another exploration mode than
+    ``RANDOM``/``DETERMINISTIC``, ``loc``/``scale`` of different shapes, devices or dtypes, a
+    0-dim ``loc``, or bounds that are not numbers or ``[]``/``[action_dim]`` tensors of
+    ``loc``'s dtype that need no gradient. ``mid``, ``half`` and ``sum(log half)`` are cached
+    and rebuilt when a bound is replaced or modified in place.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(NormalParamExtractor(), in_keys=["x"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"],
+        ...     distribution_class=TanhNormal,
+        ...     distribution_kwargs={"low": torch.tensor(-2.0), "high": torch.tensor(2.0)},
+        ...     return_log_prob=True,
+        ... )
+        >>> sampler = DirectTanhNormal()
+        >>> td = TensorDict(loc=torch.zeros(3, 2), scale=torch.ones(3, 2), batch_size=[3])
+        >>> action, log_prob = sampler(actor.module[-1], td, InteractionType.DETERMINISTIC)
+        >>> action.shape, log_prob.shape, float(action.abs().max())
+        (torch.Size([3, 2]), torch.Size([3]), 0.0)
     """
-    if getattr(dist_module, "distribution_class", None) is not TanhNormal:
-        return None
-    kwargs = dict(dist_module.distribution_kwargs)
-    if (
-        not set(kwargs) <= _SUPPORTED_KWARGS
+
+    def __init__(self) -> None:
+        self._bounds: tuple | None = None
+        self._key: tuple | None = None
+        self._affine: tuple | None = None
+
+    def __call__(
+        self, dist_module, tensordict: TensorDictBase, interaction: InteractionType | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+        """``(action, log_prob)`` of ``dist_module``'s distribution at ``tensordict``, or ``None``.
+
+        Args:
+            dist_module: the actor's ``SafeProbabilisticModule`` (distribution class, keyword
+                arguments, ``in_keys`` and ``return_log_prob``; ``log_prob`` is ``None``
+                without ``return_log_prob``).
+            tensordict: holds the Normal's ``loc`` and ``scale``, ``[*B, action_dim]``.
+            interaction: the current exploration type.
+        """
+        if (
+            interaction not in _MODES
+            or getattr(dist_module, "distribution_class", None) is not TanhNormal
+            or list(dist_module.dist_keys) != ["loc", "scale"]
+            or len(dist_module.dist_sample_keys) != 1
+        ):
+            return None
+        loc_key, scale_key = dist_module.in_keys
+        loc, scale = tensordict.get(loc_key, None), tensordict.get(scale_key, None)
+        if not _applies(dist_module, loc, scale):
+            return None
+        kwargs = dist_module.distribution_kwargs
+        affine = self._affine_for(kwargs.get("low", -1.0), kwargs.get("high", 1.0), loc)
+        if affine is None:
+            return None
+        return _sample(loc, scale, affine, interaction, dist_module.return_log_prob)
+
+    def _affine_for(self, low, high, loc: torch.Tensor) -> tuple | None:
+        versions = []
+        cacheable = True
+        for bound in (low, high):
+            if isinstance(bound, torch.Tensor):
+                if (
+                    bound.dtype != loc.dtype
+                    or bound.ndim > 1
+                    or (bound.ndim == 1 and bound.shape[0] != loc.shape[-1])
+                    or bound.requires_grad
+                ):
+                    return None
+                if bound.is_inference():  # no version counter: read afresh at every call
+                    cacheable = False
+                    versions.append(None)
+                else:
+                    versions.append(bound._version)
+            elif isinstance(bound, Number) and not isinstance(bound, bool):
+                if torch.get_default_dtype() != loc.dtype:  # TanhNormal's as_tensor dtype
+                    return None
+                versions.append(None)  # immutable: the object identity is enough
+            else:
+                return None
+        # The cache holds the bound objects (compared with ``is``, so a replaced bound is seen
+        # even where Python reuses its id) and their version counters (in-place changes).
+        key = (*versions, loc.device, loc.shape[-1])
+        if (
+            cacheable
+            and self._bounds is not None
+            and self._bounds[0] is low
+            and self._bounds[1] is high
+            and self._key == key
+        ):
+            return self._affine
+        affine = _affine(low, high, loc)
+        self._bounds, self._key, self._affine = (low, high), key, affine
+        return affine
+
+
+def _applies(dist_module, loc, scale) -> bool:
+    kwargs = dist_module.distribution_kwargs
+    return not (
+        not set(kwargs.keys()) <= _KNOWN_KWARGS
         or kwargs.get("tanh_loc", False)
         or not kwargs.get("safe_tanh", True)
         or kwargs.get("event_dims", None) not in (None, 1)
@@ -57,79 +158,51 @@ def direct_tanh_normal_bounds(dist_module) -> tuple | None:
         or getattr(dist_module, "_generator_key", None) is not None
         or dist_module._forward_hooks
         or dist_module._forward_pre_hooks
-        or list(dist_module.dist_keys) != ["loc", "scale"]
-        or len(dist_module.dist_sample_keys) != 1
+        or _nn_module._global_forward_hooks
+        or _nn_module._global_forward_pre_hooks
         or D.Distribution._validate_args
-    ):
-        return None
-    return kwargs.get("low", -1.0), kwargs.get("high", 1.0)
+        or not isinstance(loc, torch.Tensor)
+        or not isinstance(scale, torch.Tensor)
+        or loc.ndim == 0
+        or loc.shape != scale.shape
+        or loc.dtype != scale.dtype
+        or loc.device != scale.device
+        or not loc.is_floating_point()
+    )
 
 
-class AffineCache:
-    """``mid = (high + low) / 2``, ``half = (high - low) / 2`` and ``-sum(log half)`` per device/dtype.
-
-    Rebuilt when ``low``/``high`` are replaced or modified in place (tensor version counters).
-    """
-
-    def __init__(self) -> None:
-        self._key = None
-        self._value = None
-
-    def get(self, low, high, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float, bool]:
-        key = (
-            id(low),
-            id(high),
-            getattr(low, "_version", None),
-            getattr(high, "_version", None),
-            like.device,
-            like.dtype,
-            like.shape[-1],
-        )
-        if key != self._key:
-            low_t = _as_tensor(low, like)
-            high_t = _as_tensor(high, like)
-            if not bool((high_t > low_t).all()):
-                raise RuntimeError(
-                    "TanhNormal high values must be strictly greater than low values"
-                )
-            mid, half = (high_t + low_t) / 2, (high_t - low_t) / 2
-            # TanhNormal skips the affine map when the bounds are [-1, 1]; it is the identity.
-            trivial = bool((high_t == 1.0).all() and (low_t == -1.0).all())
-            log_half = float(torch.log(half).expand(like.shape[-1:]).sum())
-            self._value = (mid, half, -log_half, trivial)
-            self._key = key
-        return self._value
+def _affine(low, high, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float, bool]:
+    """``(mid, half, -sum(log half), trivial)`` computed as ``TanhNormal`` does, in the bounds' dtype."""
+    low = torch.as_tensor(low, device=loc.device)
+    high = torch.as_tensor(high, device=loc.device)
+    if not bool((high > low).all()):
+        raise RuntimeError("TanhNormal high values must be strictly greater than low values")
+    # TanhNormal skips the affine map when the bounds are [-1, 1]; it is the identity then.
+    trivial = not bool((high != 1.0).any() or (low != -1.0).any())
+    mid, half = (high + low) / 2, (high - low) / 2
+    neg_log_half = -float(torch.log(half).expand(loc.shape[-1:]).sum())
+    return mid, half, neg_log_half, trivial
 
 
-def _as_tensor(value, like: torch.Tensor) -> torch.Tensor:
-    if isinstance(value, Number):
-        return torch.tensor(float(value), device=like.device, dtype=like.dtype)
-    return value.to(device=like.device, dtype=like.dtype)
-
-
-def sample_tanh_normal(
-    loc: torch.Tensor,
-    scale: torch.Tensor,
-    bounds: tuple[torch.Tensor, torch.Tensor, float, bool],
-    interaction: InteractionType,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(action, log_prob)`` of ``TanhNormal(loc, scale, low, high)`` (see the module docstring).
-
-    ``bounds`` is :meth:`AffineCache.get`'s value; ``interaction`` is ``RANDOM`` or
-    ``DETERMINISTIC``. Differentiable in ``loc`` and ``scale`` (reparametrised in ``RANDOM``).
-    """
-    mid, half, neg_log_half, trivial = bounds
+def _sample(loc, scale, affine, interaction, return_log_prob):
+    mid, half, neg_log_half, trivial = affine
     differentiable = torch.is_grad_enabled() and (loc.requires_grad or scale.requires_grad)
     if interaction is InteractionType.RANDOM:
-        eps = torch.randn_like(loc)
-        pre_tanh = loc + eps * scale  # as Normal.rsample: the same rounding, the same action
+        # Normal.rsample: empty(shape).normal_(), then loc + eps * scale (same rounding).
+        eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()
+        pre_tanh = loc + eps * scale
         squashed = _safe_tanh(pre_tanh, differentiable)
+        action = squashed if trivial else mid + half * squashed
     else:
         squashed = _safe_tanh(loc, differentiable)
-        # dist.log_prob(action) scores atanh of the clamped squashed value, not loc itself.
-        pre_tanh = safeatanh_noeps(squashed) if differentiable else squashed.atanh()
+        action = squashed if trivial else mid + half * squashed
+        if not return_log_prob:
+            return action, None
+        # dist.log_prob(action) scores the clamped atanh of the un-scaled action, not loc.
+        pre_tanh = _safe_atanh(squashed if trivial else (action - mid) / half, differentiable)
         eps = (pre_tanh - loc) / scale
-    action = squashed if trivial else mid + half * squashed
+    if not return_log_prob:
+        return action, None
     # log N(u; loc, scale) - log(1 - tanh(u)^2), summed over the action dims.
     per_dim = 2.0 * (pre_tanh + F.softplus(-2.0 * pre_tanh)) - scale.log()
     per_dim = torch.addcmul(per_dim, eps, eps, value=-0.5)
@@ -142,3 +215,10 @@ def _safe_tanh(x: torch.Tensor, differentiable: bool) -> torch.Tensor:
         return safetanh_noeps(x)
     lim = 1.0 - torch.finfo(x.dtype).resolution
     return x.tanh().clamp_(-lim, lim)
+
+
+def _safe_atanh(y: torch.Tensor, differentiable: bool) -> torch.Tensor:
+    if differentiable:
+        return safeatanh_noeps(y)
+    lim = 1.0 - torch.finfo(y.dtype).resolution
+    return y.clamp(-lim, lim).atanh()

@@ -14,7 +14,6 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import (
-    InteractionType,
     NormalParamExtractor,
     TensorDictModule,
     set_interaction_type,
@@ -26,11 +25,7 @@ from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_options.modules._specs import check_action_spec, feature_dim
-from torchrl_options.modules._tanh_normal import (
-    AffineCache,
-    direct_tanh_normal_bounds,
-    sample_tanh_normal,
-)
+from torchrl_options.modules._tanh_normal import DirectTanhNormal
 from torchrl_options.modules._tdmodule import (
     FastWriteModule,
     call_parent_forward,
@@ -49,8 +44,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 Backbone = Literal["moe", "per_option"]
-# Exploration modes in which SquashedGaussianActor samples a TanhNormal without building it.
-_DIRECT_MODES = (InteractionType.RANDOM, InteractionType.DETERMINISTIC)
 
 
 class IntraOptionPolicyNet(nn.Module):
@@ -137,11 +130,10 @@ class SquashedGaussianActor(ProbabilisticActor):
     is about a tenth of a collector step. With a ``TanhNormal`` in ``RANDOM`` or
     ``DETERMINISTIC`` exploration mode the action and its log-probability are computed in
     closed form (the same action bit for bit, the same log-probability to float rounding;
-    about 25 us instead of 300 us at batch 1, see ``_tanh_normal``) instead of building the
-    distribution. Calls with ``tensordict_out``, keyword arguments, ``skip_existing``,
-    ``return_composite`` or ``inplace`` go through the parent unchanged, as does everything
-    else (``get_dist``, ``log_prob``, specs, ``safe=True`` projection, other distributions or
-    ``TanhNormal`` options, ``num_samples``, generators, argument validation).
+    ~30 us instead of ~150 us at batch 1, see :class:`~torchrl_options.modules._tanh_normal.DirectTanhNormal`
+    for what falls back) instead of building the distribution. Calls with ``tensordict_out``,
+    keyword arguments, ``skip_existing``, ``return_composite`` or ``inplace`` go through the
+    parent unchanged, as does everything else (``get_dist``, ``log_prob``, specs).
 
     Examples:
         >>> import torch
@@ -160,7 +152,7 @@ class SquashedGaussianActor(ProbabilisticActor):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self._affine_cache = AffineCache()
+        self._direct_tanh_normal = DirectTanhNormal()
 
     def forward(self, tensordict: TensorDictBase | None = None, *args, **kwargs):
         if (
@@ -177,18 +169,14 @@ class SquashedGaussianActor(ProbabilisticActor):
                 return self.forward(tensordict)
         for module in params:
             tensordict = module(tensordict)
-        if mode in _DIRECT_MODES and self._requires_sample:
-            bounds = direct_tanh_normal_bounds(dist_module)
-            if bounds is not None:
-                loc_key, scale_key = dist_module.in_keys
-                loc, scale = tensordict.get(loc_key), tensordict.get(scale_key)
-                if loc.ndim >= 1 and loc.is_floating_point():
-                    affine = self._affine_cache.get(*bounds, loc)
-                    action, log_prob = sample_tanh_normal(loc, scale, affine, mode)
-                    tensordict.set(dist_module.dist_sample_keys[0], action)
-                    if dist_module.return_log_prob:
-                        tensordict.set(dist_module.log_prob_key, log_prob)
-                    return tensordict
+        if self._requires_sample:
+            sampled = self._direct_tanh_normal(dist_module, tensordict, mode)
+            if sampled is not None:
+                action, log_prob = sampled
+                tensordict.set(dist_module.dist_sample_keys[0], action)
+                if log_prob is not None:
+                    tensordict.set(dist_module.log_prob_key, log_prob)
+                return tensordict
         return dist_module(tensordict, _requires_sample=self._requires_sample)
 
 
