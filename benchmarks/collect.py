@@ -255,6 +255,7 @@ def main() -> None:
     print(
         f"  SAC    / raw dm_control   {best['SAC actor, plain env'] / best['raw dm_control']:.2f}x"
     )
+    torch.set_num_threads(THREADS)  # closing the batched envs above raised it (see collector_fps)
     with torch.no_grad():
         breakdown = policy_breakdown(agent, sac, specs)
     print(f"policy call breakdown, CPU us per call at batch {args.num_envs}:")
