@@ -250,7 +250,7 @@ def test_collector_auto_registers_init_tracker_and_option_primer():
 def test_compiled_policy_matches_eager_and_follows_the_exploration_mode():
     # torch.compile's guards must see the exploration type that the selector and the actor
     # read in Python: alternating RANDOM and DETERMINISTIC calls on one compiled policy give
-    # the eager outputs. backend="eager" checks dynamo's capture and guards without a C++
+    # the eager outputs (actions bit for bit: the direct TanhNormal path draws like torchrl's). backend="eager" checks dynamo's capture and guards without a C++
     # toolchain; its random ops draw from the same generator as eager mode.
     from tensordict import TensorDict
     from torchrl.data import Bounded
@@ -272,7 +272,9 @@ def test_compiled_policy_matches_eager_and_follows_the_exploration_mode():
                 eager = agent.policy(td.clone())
                 torch.manual_seed(0)
                 out = compiled(td.clone())
-            for key in ("option", "option_terminated", "action", "action_log_prob"):
+            for key in ("option", "option_terminated", "action"):
                 assert torch.equal(out[key], eager[key]), (mode, key)
+            # compiled, the actor takes torchrl's TanhNormal path: the same value to rounding
+            torch.testing.assert_close(out["action_log_prob"], eager["action_log_prob"])
             actions[mode] = out["action"]
     assert not torch.equal(actions[ExplorationType.RANDOM], actions[ExplorationType.DETERMINISTIC])

@@ -339,3 +339,96 @@ def test_bad_bounds_raise_like_torchrl(actor_index):
     _, actors = _pair(torch.zeros(1), torch.ones(1), torch.tensor(1.0), torch.tensor(1.0))
     with pytest.raises(RuntimeError, match="high values must be strictly greater"):
         _run(actors[actor_index], TensorDict(observation=torch.zeros(1)), RANDOM)
+
+
+def _train_step_grads(actor, params, td, mode):
+    out = _run(actor, td, mode)
+    (out["action"].pow(2).sum() + out["action_log_prob"].sum()).backward()
+    grads = (params.loc.grad.clone(), params.scale.grad.clone())
+    params.zero_grad()
+    return grads
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC], ids=str)
+def test_training_after_inference_mode_collection(mode):
+    # A cache filled under inference_mode (e.g. collection) must not hold inference tensors:
+    # they cannot be saved for the backward of the next training call.
+    torch.manual_seed(5)
+    loc, scale = torch.randn(4, 3), torch.rand(4, 3) + 0.1
+    grads = []
+    for actor_index in (0, 1):
+        params, actors = _pair(loc, scale, *BOUNDS[2])
+        td = TensorDict(observation=torch.zeros(4, 3), batch_size=[4])
+        with torch.inference_mode():
+            _run(actors[actor_index], td, mode)
+        grads.append(_train_step_grads(actors[actor_index], params, td, mode))
+    for ours, reference in zip(*grads):
+        torch.testing.assert_close(ours, reference)
+
+
+def test_bound_changes_without_version_bump_are_picked_up():
+    low, high = torch.tensor(-1.0), torch.tensor(1.0)
+    _, (ours, stock) = _pair(torch.zeros(1), torch.ones(1), low, high)
+    td = TensorDict(observation=torch.zeros(1))
+    assert _run(ours, td, DETERMINISTIC)["action"].item() == 0.0
+    high.data.fill_(3.0)  # .data writes do not move the version counter
+    assert _run(ours, td, DETERMINISTIC)["action"].item() == 1.0
+    high.data = torch.tensor(5.0)
+    assert _run(ours, td, DETERMINISTIC)["action"].item() == 2.0
+    assert _run(stock, td, DETERMINISTIC)["action"].item() == 2.0
+
+
+def test_deepcopy_after_in_place_bound_change():
+    # A deepcopy (a target network) restarts version counters: a bound cached at version 1
+    # and then changed in place must not look unchanged in the copy.
+    import copy
+
+    _, (ours, _) = _pair(torch.zeros(1), torch.ones(1), torch.tensor(-1.0), torch.tensor(1.0))
+    td = TensorDict(observation=torch.zeros(1))
+    _run(ours, td, DETERMINISTIC)
+    copied = copy.deepcopy(ours)
+    copied.module[-1].distribution_kwargs["high"].fill_(3.0)
+    assert _run(copied, td, DETERMINISTIC)["action"].item() == 1.0
+    assert _run(ours, td, DETERMINISTIC)["action"].item() == 0.0
+
+
+@pytest.mark.parametrize("bounds", BOUNDS[1:], ids=["exact in float16", "inexact"])
+@pytest.mark.parametrize("convert", ["double", "half"])
+def test_dtype_conversion_of_the_actor(convert, bounds):
+    # TensorDictParams bounds are converted with the module, in place of the same object.
+    torch.manual_seed(6)
+    kwargs = TensorDictParams(
+        TensorDict(low=bounds[0].clone(), high=bounds[1].clone()), no_convert=True
+    )
+    _, (ours, stock) = _pair(torch.randn(3), torch.rand(3) + 0.1, None, None, dist_kwargs=kwargs)
+    td = TensorDict(observation=torch.zeros(3))
+    _run(ours, td, DETERMINISTIC)  # fills the cache in float32
+    ours, stock = getattr(ours, convert)(), getattr(stock, convert)()
+    dtype = torch.float64 if convert == "double" else torch.float16
+    assert ours.module[-1].distribution_kwargs["low"].dtype == dtype
+    td = TensorDict(observation=torch.zeros(3, dtype=dtype))
+    for mode in (RANDOM, DETERMINISTIC):
+        a, b = _run(ours, td, mode), _run(stock, td, mode)
+        assert a["action"].dtype == b["action"].dtype == dtype
+        assert torch.equal(a["action"], b["action"])
+        assert a["action_log_prob"].dtype == b["action_log_prob"].dtype
+        tolerance = {"atol": 1e-2, "rtol": 1e-2} if convert == "half" else {}  # a float16 ulp
+        torch.testing.assert_close(a["action_log_prob"], b["action_log_prob"], **tolerance)
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC], ids=str)
+def test_compiles_to_one_graph(mode):
+    # Traced by torch.compile, the actor takes torchrl's path (which traces without a break).
+    from torchrl_options.modules import make_intra_option_actor
+
+    actor = make_intra_option_actor(5, Bounded(-1.0, 1.0, shape=(2,)), 4, num_cells=16)
+    td = TensorDict(observation=torch.randn(3, 5), option=torch.tensor([0, 1, 2]), batch_size=[3])
+    torch._dynamo.reset()
+    compiled = torch.compile(actor, fullgraph=True, backend="eager")
+    with set_exploration_type(mode), torch.no_grad():
+        torch.manual_seed(0)
+        out = compiled(td.clone())
+        torch.manual_seed(0)
+        eager = actor(td.clone())
+    assert torch.equal(out["action"], eager["action"])
+    torch.testing.assert_close(out["action_log_prob"], eager["action_log_prob"])

@@ -50,9 +50,10 @@ class DirectTanhNormal:
     ``num_samples``, a generator, forward hooks (``safe=True`` projection is one, global hooks
     count), ``torch.distributions`` argument validation, another exploration mode than
     ``RANDOM``/``DETERMINISTIC``, ``loc``/``scale`` of different shapes, devices or dtypes, a
-    0-dim ``loc``, or bounds that are not numbers or ``[]``/``[action_dim]`` tensors of
-    ``loc``'s dtype that need no gradient. ``mid``, ``half`` and ``sum(log half)`` are cached
-    and rebuilt when a bound is replaced or modified in place.
+    0-dim ``loc``, bounds that are not numbers or ``[]``/``[action_dim]`` tensors of ``loc``'s
+    dtype that need no gradient, or a call being traced by ``torch.compile``. ``mid``, ``half``
+    and ``sum(log half)`` are cached and rebuilt whenever a bound's value, dtype or device
+    differs from the cached copy (two ``torch.equal`` per call).
 
     Examples:
         >>> import torch
@@ -91,7 +92,9 @@ class DirectTanhNormal:
             interaction: the current exploration type.
         """
         if (
-            interaction not in _MODES
+            # Compiled, torchrl's path traces into one graph; the cache checks here would not.
+            torch.compiler.is_compiling()
+            or interaction not in _MODES
             or getattr(dist_module, "distribution_class", None) is not TanhNormal
             or list(dist_module.dist_keys) != ["loc", "scale"]
             or len(dist_module.dist_sample_keys) != 1
@@ -108,8 +111,6 @@ class DirectTanhNormal:
         return _sample(loc, scale, affine, interaction, dist_module.return_log_prob)
 
     def _affine_for(self, low, high, loc: torch.Tensor) -> tuple | None:
-        versions = []
-        cacheable = True
         for bound in (low, high):
             if isinstance(bound, torch.Tensor):
                 if (
@@ -119,31 +120,42 @@ class DirectTanhNormal:
                     or bound.requires_grad
                 ):
                     return None
-                if bound.is_inference():  # no version counter: read afresh at every call
-                    cacheable = False
-                    versions.append(None)
-                else:
-                    versions.append(bound._version)
             elif isinstance(bound, Number) and not isinstance(bound, bool):
                 if torch.get_default_dtype() != loc.dtype:  # TanhNormal's as_tensor dtype
                     return None
-                versions.append(None)  # immutable: the object identity is enough
             else:
                 return None
-        # The cache holds the bound objects (compared with ``is``, so a replaced bound is seen
-        # even where Python reuses its id) and their version counters (in-place changes).
-        key = (*versions, loc.device, loc.shape[-1])
+        # The cache is checked against value snapshots of the bounds, not their identity or
+        # version counters: ``.data`` writes, ``.to(dtype)`` of a module holding them and
+        # deepcopies (target networks) change a bound without bumping its version.
+        key = (loc.device, loc.dtype, loc.shape[-1])
         if (
-            cacheable
-            and self._bounds is not None
-            and self._bounds[0] is low
-            and self._bounds[1] is high
-            and self._key == key
+            self._key == key
+            and _same_bound(self._bounds[0], low)
+            and _same_bound(self._bounds[1], high)
         ):
             return self._affine
-        affine = _affine(low, high, loc)
-        self._bounds, self._key, self._affine = (low, high), key, affine
+        # Built outside inference mode: inference tensors cannot be saved for backward, and a
+        # cache filled while collecting under inference_mode is read again in training.
+        with torch.inference_mode(False):
+            affine = _affine(low, high, loc)
+            bounds = tuple(
+                b.detach().clone() if isinstance(b, torch.Tensor) else b for b in (low, high)
+            )
+        self._bounds, self._key, self._affine = bounds, key, affine
         return affine
+
+
+def _same_bound(snapshot, bound) -> bool:
+    # dtypes need no check: bounds must have loc's dtype, and loc's dtype is in the cache key.
+    if isinstance(bound, torch.Tensor):
+        return (
+            isinstance(snapshot, torch.Tensor)
+            and snapshot.device == bound.device  # torch.equal raises across devices
+            and snapshot.shape == bound.shape
+            and torch.equal(snapshot, bound)
+        )
+    return type(snapshot) is type(bound) and snapshot == bound
 
 
 def _applies(dist_module, loc, scale) -> bool:
