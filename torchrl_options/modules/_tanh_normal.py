@@ -199,22 +199,21 @@ def _affine(low, high, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, f
 def _sample(loc, scale, affine, interaction, return_log_prob):
     mid, half, neg_log_half, trivial = affine
     differentiable = torch.is_grad_enabled() and (loc.requires_grad or scale.requires_grad)
-    if interaction is InteractionType.RANDOM:
+    sampled = interaction is InteractionType.RANDOM
+    if sampled:
         # Normal.rsample: empty(shape).normal_(), then loc + eps * scale (same rounding).
         eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()
         pre_tanh = loc + eps * scale
         squashed = _safe_tanh(pre_tanh, differentiable)
-        action = squashed if trivial else mid + half * squashed
     else:
         squashed = _safe_tanh(loc, differentiable)
-        action = squashed if trivial else mid + half * squashed
-        if not return_log_prob:
-            return action, None
+    action = squashed if trivial else mid + half * squashed
+    if not return_log_prob:
+        return action, None
+    if not sampled:
         # dist.log_prob(action) scores the clamped atanh of the un-scaled action, not loc.
         pre_tanh = _safe_atanh(squashed if trivial else (action - mid) / half, differentiable)
         eps = (pre_tanh - loc) / scale
-    if not return_log_prob:
-        return action, None
     # log N(u; loc, scale) - log(1 - tanh(u)^2), summed over the action dims.
     per_dim = 2.0 * (pre_tanh + F.softplus(-2.0 * pre_tanh)) - scale.log()
     per_dim = torch.addcmul(per_dim, eps, eps, value=-0.5)
@@ -222,6 +221,8 @@ def _sample(loc, scale, affine, interaction, return_log_prob):
     return action, per_dim.sum(-1) + constant
 
 
+# Without gradients, torchrl's safetanh_noeps / safeatanh_noeps (autograd Functions) are the
+# same tanh/atanh and clamp, but their Function.apply costs ~15 us per call at batch 1.
 def _safe_tanh(x: torch.Tensor, differentiable: bool) -> torch.Tensor:
     if differentiable:  # torchrl's autograd function: the gradient passes the clamp
         return safetanh_noeps(x)
