@@ -110,9 +110,11 @@ def _intra_target_by_hand(data, epsilon):
         torch.stack([_linear(s_next, INTER_TW[j], INTER_TB[j]) for j in range(2)]).min(0).values
     )
     beta = _pick(torch.sigmoid(_linear(s_next, TERM_W, TERM_B)), w)  # beta_w(s'), current net
+    # pi_Omega is the selector's: greedy on the online first inter-critic Q_psi_1 (eq. 15)
+    q_selector = _linear(s_next, INTER_W[0], INTER_B[0])
     probs = torch.full_like(q_next, epsilon / 2)
     probs.scatter_add_(
-        -1, q_next.argmax(-1, keepdim=True), torch.full_like(q_next[:, :1], 1 - epsilon)
+        -1, q_selector.argmax(-1, keepdim=True), torch.full_like(q_next[:, :1], 1 - epsilon)
     )
     u = (1 - beta) * _pick(q_next, w) + beta * (probs * q_next).sum(-1)
     not_terminated = (~data["next", "terminated"]).float().squeeze(-1)
@@ -132,12 +134,43 @@ def test_intra_q_target_is_eq15_with_exact_epsilon_greedy_expectation(case):
     torch.testing.assert_close(loss(data)["loss_intra_qvalue"], _intra_loss(data, target))
 
 
+def test_pi_omega_in_eq15_is_greedy_on_the_online_critic_the_selector_uses(case):
+    loss, data = case
+    # s' where the online Q_psi_1 and the target min bar Q_psi disagree on the best option
+    data["next", "observation"] = torch.tensor([[1.0, 0.0], [0.0, 1.5], [-1.0, 0.0], [2.0, 2.0]])
+    s_next = data["next", "observation"]
+    q_selector = _linear(s_next, INTER_W[0], INTER_B[0])
+    q_target = (
+        torch.stack([_linear(s_next, INTER_TW[j], INTER_TB[j]) for j in range(2)]).min(0).values
+    )
+    disagree = q_selector.argmax(-1) != q_target.argmax(-1)
+    assert disagree.any() and not disagree.all()
+    # at s' = (0, 1.5): Q_psi_1 = (1.25, 1.0) picks option 0, bar Q_psi = (0.75, 0.95) option 1
+    torch.testing.assert_close(q_selector[1], torch.tensor([1.25, 1.0]))
+    torch.testing.assert_close(q_target[1], torch.tensor([0.75, 0.95]))
+    loss.epsilon = 0.0
+    target, q_next, beta = _intra_target_by_hand(data, 0.0)
+    w = data["option"]
+    explicit = data["next", "reward"].squeeze(-1) + GAMMA * (
+        (1 - beta) * _pick(q_next, w) + beta * _pick(q_next, q_selector.argmax(-1))
+    )
+    torch.testing.assert_close(target, explicit)
+    torch.testing.assert_close(loss(data)["loss_intra_qvalue"], _intra_loss(data, explicit))
+    # the argmax of the target critics (the old rule) gives another loss on this case
+    wrong = data["next", "reward"].squeeze(-1) + GAMMA * (
+        (1 - beta) * _pick(q_next, w) + beta * q_next.max(-1).values
+    )
+    assert not torch.allclose(_intra_loss(data, wrong), _intra_loss(data, explicit))
+
+
 @pytest.mark.parametrize("epsilon", [0.0, 1.0])
 def test_epsilon_zero_backs_up_greedy_value_and_one_the_uniform_mean(case, epsilon):
     loss, data = case
     loss.epsilon = epsilon
     target, q_next, beta = _intra_target_by_hand(data, epsilon)
-    switch = q_next.max(-1).values if epsilon == 0.0 else q_next.mean(-1)
+    q_selector = _linear(data["next", "observation"], INTER_W[0], INTER_B[0])
+    greedy = _pick(q_next, q_selector.argmax(-1))  # pi_Omega greedy on the online Q_psi_1
+    switch = greedy if epsilon == 0.0 else q_next.mean(-1)
     explicit = data["next", "reward"].squeeze(-1) + GAMMA * (
         (1 - beta) * _pick(q_next, data["option"]) + beta * switch
     )

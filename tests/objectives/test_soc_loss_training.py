@@ -101,11 +101,12 @@ class _SharedTrunkHead(nn.Module):
 
 
 @pytest.mark.parametrize("separate_losses", [True, False])
-def test_shared_trunk_is_trained_by_the_actor_only_with_separate_losses(separate_losses):
+def test_shared_trunk_is_live_in_the_critic_and_trained_by_it_unless_separate_losses(
+    separate_losses,
+):
     actor, intra, _, termination = make_nets()
-    trunk = actor.module[
-        0
-    ].module.loc  # Linear(2, 2): reuse it as a shared trunk of the inter critic
+    # Linear(2, 2) of the actor, reused as a shared trunk of the inter critic
+    trunk = actor.module[0].module.loc
     inter = TensorDictModule(
         _SharedTrunkHead(nn.Linear(2, 4), 2), ["observation"], ["option_value"]
     )
@@ -116,14 +117,17 @@ def test_shared_trunk_is_trained_by_the_actor_only_with_separate_losses(separate
     assert actor.module[0].module.loc is trunk and trunk.weight is loss.actor_network_params.get(
         ("module", "0", "module", "loc", "weight")
     )
-    critic_copy = loss.inter_qvalue_network_params.get(("module", "trunk", "0", "weight"))
-    assert isinstance(critic_copy, nn.Parameter) != separate_losses
+    critic_entry = loss.inter_qvalue_network_params.get(("module", "trunk", "0", "weight"))
+    assert not isinstance(critic_entry, nn.Parameter)  # never a copy the loss would train
+    assert critic_entry.data_ptr() == trunk.weight.data_ptr()  # both members read the live tensor
     loss(make_batch())["loss_inter_qvalue"].backward()
-    assert trunk.weight.grad is None  # the critic loss never reaches the actor's copy
     if separate_losses:
-        torch.testing.assert_close(
-            critic_copy[1], trunk.weight.data
-        )  # tied to the live actor weights
+        assert trunk.weight.grad is None  # the critic loss never reaches the actor's trunk
+    else:
+        assert trunk.weight.grad is not None and trunk.weight.grad.abs().sum() > 0
+    # its own layer is trained by the critic loss in both settings
+    own = loss.inter_qvalue_network_params.get(("module", "trunk", "1", "weight"))
+    assert own.grad is not None and own.grad[0].abs().sum() > 0
 
 
 def test_one_option_with_certain_termination_is_sac_with_a_state_value_function():

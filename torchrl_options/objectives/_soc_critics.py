@@ -19,6 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_options.modules import moe_balancing_loss
 from torchrl_options.objectives._functional import rsample_with_log_prob
+from torchrl_options.objectives._soc_setup import online_critic_params
 from torchrl_options.objectives._soc_terms import intra_option_bootstrap, pick_option
 
 if TYPE_CHECKING:
@@ -74,13 +75,13 @@ def critic_predictions(
     """Each online critic's own prediction on the data at ``option``: ``(intra, inter)``, ``[num_q, *B]``."""
     keys = loss.tensor_keys
     data_td = tensordict.select(*loss.intra_qvalue_network.in_keys, strict=False)
-    intra_pred = loss._vmap_intra(data_td, loss.intra_qvalue_network_params).get(
+    intra_pred = loss._vmap_intra(data_td, online_critic_params(loss, "intra_qvalue_network")).get(
         keys.intra_option_value
     )
     intra_pred = pick_option(intra_pred, option)
     inter_now = loss._vmap_inter(
         tensordict.select(*loss.inter_qvalue_network.in_keys, strict=False),
-        loss.inter_qvalue_network_params,
+        online_critic_params(loss, "inter_qvalue_network"),
     )
     inter_pred = pick_option(inter_now.get(keys.option_value), option)
     return intra_pred, inter_pred
@@ -89,16 +90,20 @@ def critic_predictions(
 @torch.no_grad()
 def next_option_values(
     loss: SoftOptionCriticLoss, next_td: TensorDictBase
-) -> tuple[Tensor, Tensor]:
-    """``(Q_psi(s', .), bar Q_psi(s', .))``: min over the online (eq. 17) and the target (eq. 15)
-    inter-critics at ``s'``, ``[*B, n]``, without gradient."""
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Inter-option values at ``s'``, ``[*B, n]`` each, without gradient.
+
+    Returns ``(min_j Q_psi_j(s', .), Q_psi_1(s', .), min_j bar Q_psi_j(s', .))``: the online
+    min (eq. 17's advantage), the first online critic, which is the module the option selector
+    acts with (``pi_Omega`` of eq. 15 is greedy on it), and the target min (eq. 15's values).
+    """
     option_value = loss.tensor_keys.option_value
     next_inter_td = next_td.select(*loss.inter_qvalue_network.in_keys, strict=False)
     # two calls: cheaper than concatenating both parameter sets at every update
     online = loss._vmap_inter(next_inter_td, loss._cached_detached_inter_params)
-    online = online.get(option_value).min(0).values
+    online = online.get(option_value)
     target = loss._vmap_inter(next_inter_td, loss.target_inter_qvalue_network_params)
-    return online, target.get(option_value).min(0).values
+    return online.min(0).values, online[0], target.get(option_value).min(0).values
 
 
 def next_termination_prob(
@@ -129,12 +134,18 @@ def intra_option_target(
     termination_prob: Tensor,
     option: Tensor,
     epsilon: Tensor,
+    policy_option_value: Tensor,
 ) -> Tensor:
-    """Eq. 15's target ``[*B]``, detached: the exact expectation over the epsilon-greedy
-    ``pi_Omega`` at ``s'`` (``termination_prob`` is detached here) bootstrapped by the loss's
-    value estimator (``r + gamma (1 - terminated) U(s', omega)``)."""
+    """Eq. 15's target ``[*B]``, detached: the exact expectation of ``next_option_value`` over
+    the epsilon-greedy ``pi_Omega`` at ``s'``, greedy on ``policy_option_value``
+    (``termination_prob`` is detached here), bootstrapped by the loss's value estimator
+    (``r + gamma (1 - terminated) U(s', omega)``)."""
     next_value = intra_option_bootstrap(
-        next_option_value, termination_prob.detach(), option, epsilon
+        next_option_value,
+        termination_prob.detach(),
+        option,
+        epsilon,
+        policy_option_value=policy_option_value,
     )
     reward = tensordict.get(("next", loss.tensor_keys.reward))
     intra_target = loss.value_estimator.value_estimate(

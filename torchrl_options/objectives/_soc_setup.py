@@ -6,10 +6,16 @@ the key plumbing (``in_keys``, ``out_keys``, the value estimator's keys).
 copies of the module's parameters, so the module the user passed (which the option selector
 acts with) would never be trained. Here member 0 starts from the module's own initialisation
 and the module's tensors are then pointed at member 0's storage.
+
+Tensors a critic shares with the actor or the termination network (the expert banks and gate
+tensors of the modular option critic, paper §4.3) are never copied: every ensemble member
+reads the live tensor (:class:`SharedTensor`), so the critic the collector acts with is
+exactly the loss's first member whatever the number of updates.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from numbers import Number
 
 import torch
@@ -18,6 +24,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data.tensor_specs import Composite, TensorSpec
 
+from torchrl_options.modules import MixtureOfExperts
 from torchrl_options.modules._specs import check_positive_int
 
 __all__ = [
@@ -27,6 +34,11 @@ __all__ = [
     "bind_first_member",
     "setup_first_member",
     "bind_first_members",
+    "SharedTensor",
+    "find_shared_tensors",
+    "bind_shared_tensors",
+    "online_critic_params",
+    "register_shared_state_dict_hooks",
     "resolve_target_entropy",
     "OUT_KEYS",
     "loss_in_keys",
@@ -135,9 +147,126 @@ def setup_first_member(loss: nn.Module, name: str, module: nn.Module, shared: se
 
 
 def bind_first_members(loss: nn.Module) -> None:
-    """:func:`bind_first_member` for every critic set up by :func:`setup_first_member`."""
+    """:func:`bind_first_member` for every critic set up by :func:`setup_first_member`, and
+    :func:`bind_shared_tensors` for its shared tensors."""
     for name, keys in loss.__dict__["_first_member_keys"].items():
         bind_first_member(getattr(loss, name), getattr(loss, name + "_params"), keys)
+        if name in loss.__dict__.get("_shared_tensors", {}):
+            bind_shared_tensors(loss, name)
+
+
+@dataclass(frozen=True)
+class SharedTensor:
+    """A critic tensor that is a tensor of the actor or the termination network.
+
+    Attributes:
+        key: its key in the critic's parameters.
+        source: ``"actor_network_params"`` or ``"termination_network_params"``.
+        source_key: its key there.
+        trained_by_critic: whether the critic's loss reaches it (``separate_losses=False``, or
+            a MoE gate tensor, whose rows each route one component: the critic's forward only
+            reaches its own rows).
+    """
+
+    key: NestedKey
+    source: str
+    source_key: NestedKey
+    trained_by_critic: bool
+
+
+def find_shared_tensors(
+    critic: nn.Module, sources: dict[str, nn.Module], separate_losses: bool
+) -> list[SharedTensor]:
+    """The tensors of ``critic`` that belong to one of ``sources`` (name -> module)."""
+    owners = {}
+    for source, module in sources.items():
+        for key, value in TensorDict.from_module(module).items(True, True):
+            owners.setdefault(id(value), (source, key))
+    gate_tensors = {
+        id(p)
+        for m in critic.modules()
+        if isinstance(m, MixtureOfExperts)
+        for p in m.gate.parameters()
+    }
+    shared = []
+    for key, value in TensorDict.from_module(critic).items(True, True):
+        if id(value) in owners:
+            source, source_key = owners[id(value)]
+            trained = not separate_losses or id(value) in gate_tensors
+            shared.append(SharedTensor(key, source, source_key, trained))
+    return shared
+
+
+def bind_shared_tensors(loss: nn.Module, name: str) -> None:
+    """Points the shared entries of ``loss.<name>_params`` at the live source tensors again
+    (expanded views, no copy): after a device or dtype move they would be stale copies, and
+    ``SoftUpdate`` moves the target of a shared tensor towards these entries."""
+    params = getattr(loss, name + "_params")
+    for shared in loss.__dict__["_shared_tensors"][name]:
+        live = getattr(loss, shared.source).get(shared.source_key)
+        view = live.data.expand(params.shape[0], *live.shape)
+        # A leaf that requires grad (a buffer, not a parameter: no optimizer sees it, and no
+        # forward differentiates through it): SoftUpdate only moves the targets of sources that
+        # require grad, and the shared tensors' targets must move too.
+        params.set(shared.key, view.requires_grad_(live.requires_grad))
+
+
+def shared_state_dict_keys(loss: nn.Module, prefix: str = "") -> set[str]:
+    """The state-dict keys of the shared entries of the critics' parameters: views of the
+    actor's / termination network's tensors, saved under those (see
+    :func:`register_shared_state_dict_hooks`)."""
+    keys = set()
+    for name, shared_tensors in loss.__dict__.get("_shared_tensors", {}).items():
+        for shared in shared_tensors:
+            key = shared.key if isinstance(shared.key, tuple) else (shared.key,)
+            keys.add(prefix + ".".join((name + "_params", *key)))
+    return keys
+
+
+def register_shared_state_dict_hooks(loss: nn.Module) -> None:
+    """Keeps the shared entries out of ``loss.state_dict()`` and ``load_state_dict``.
+
+    They are expanded views of tensors that the state dict already holds under the actor's or
+    the termination network's parameters; loading into an expanded view is impossible (one
+    memory location per ensemble member) and, after loading the source, unnecessary.
+    """
+
+    def drop_on_save(module, state_dict, prefix, local_metadata):
+        for key in shared_state_dict_keys(module, prefix):
+            state_dict.pop(key, None)
+
+    def drop_on_load(module, state_dict, prefix, *args):
+        for key in shared_state_dict_keys(module, prefix):
+            state_dict.pop(key, None)  # checkpoints written before they were left out
+
+    def not_missing(module, incompatible_keys):
+        shared = shared_state_dict_keys(module)
+        missing = incompatible_keys.missing_keys
+        missing[:] = [key for key in missing if not any(key.endswith(s) for s in shared)]
+
+    loss.register_state_dict_post_hook(drop_on_save)
+    loss.register_load_state_dict_pre_hook(drop_on_load)
+    loss.register_load_state_dict_post_hook(not_missing)
+
+
+def online_critic_params(loss: nn.Module, name: str) -> TensorDictBase:
+    """The parameters of the online critic ensemble ``name`` for a forward that is trained.
+
+    Without shared tensors these are ``loss.<name>_params`` themselves. Shared tensors enter
+    as expansions of the live tensor over the ensemble dim, with gradient where the critic
+    trains them (:class:`SharedTensor`) and detached elsewhere.
+    """
+    params = getattr(loss, name + "_params")
+    shared_tensors = loss.__dict__["_shared_tensors"][name]
+    if not shared_tensors:
+        return params
+    out = params.exclude(*[shared.key for shared in shared_tensors])
+    for shared in shared_tensors:
+        live = getattr(loss, shared.source).get(shared.source_key)
+        if not shared.trained_by_critic:
+            live = live.detach()
+        out.set(shared.key, live.expand(params.shape[0], *live.shape))
+    return out
 
 
 def resolve_target_entropy(

@@ -20,20 +20,42 @@ def pick_option(values: Tensor, option: Tensor) -> Tensor:
 
 
 def intra_option_bootstrap(
-    next_option_value: Tensor, termination_prob: Tensor, option: Tensor, epsilon: Tensor | float
+    next_option_value: Tensor,
+    termination_prob: Tensor,
+    option: Tensor,
+    epsilon: Tensor | float,
+    *,
+    policy_option_value: Tensor | None = None,
 ) -> Tensor:
     """``U(s', w) = (1 - beta_w(s')) Q(s', w) + beta_w(s') sum_w' pi_Omega(w'|s') Q(s', w')`` (eqs. 12, 15).
 
     ``pi_Omega`` is the selector's own epsilon-greedy distribution (exact expectation, not an
-    argmax); ``epsilon = 0`` gives ``V(s') = max_w Q(s', w)`` (eq. 13).
+    argmax), greedy on ``policy_option_value``: the values the option selector acts on (the
+    online ``Q_psi``), while ``Q`` are the (target) values backed up. ``epsilon = 0`` gives
+    ``Q(s', argmax_w Q_policy(s', w))``, which is ``V(s') = max_w Q(s', w)`` (eq. 13) when both
+    are the same values.
 
     Args:
         next_option_value: ``[*B, n]`` option values at ``s'``.
         termination_prob: ``[*B]`` ``beta_w(s')`` of the option ``w`` that was running.
         option: ``[*B]`` the running option ``w``.
         epsilon: of ``pi_Omega``.
+        policy_option_value: ``[*B, n]`` values ``pi_Omega`` is greedy on. Defaults to
+            ``next_option_value``.
+
+    Examples:
+        >>> import torch
+        >>> target_q = torch.tensor([[1.0, 3.0]])   # bar Q_psi(s', .)
+        >>> online_q = torch.tensor([[2.0, 0.0]])   # Q_psi(s', .): the selector picks option 0
+        >>> # beta = 1, eps = 0.5: pi_Omega = [0.75, 0.25] -> 0.75 * 1 + 0.25 * 3
+        >>> intra_option_bootstrap(target_q, torch.tensor([1.0]), torch.tensor([1]), 0.5,
+        ...                        policy_option_value=online_q)
+        tensor([1.5000])
     """
-    switch_value = (epsilon_greedy_probs(next_option_value, epsilon) * next_option_value).sum(-1)
+    if policy_option_value is None:
+        policy_option_value = next_option_value
+    pi_omega = epsilon_greedy_probs(policy_option_value, epsilon)
+    switch_value = (pi_omega * next_option_value).sum(-1)
     keep_value = pick_option(next_option_value, option)
     return (1 - termination_prob) * keep_value + termination_prob * switch_value
 

@@ -32,8 +32,10 @@ from torchrl_options.objectives._soc_setup import (
     OUT_KEYS,
     bind_first_members,
     check_arguments,
+    find_shared_tensors,
     loss_in_keys,
     parse_epsilon,
+    register_shared_state_dict_hooks,
     resolve_target_entropy,
     setup_first_member,
     value_estimator_keys,
@@ -56,8 +58,11 @@ class SoftOptionCriticLoss(LossModule):
 
     * inter-Q (eq. 14): :math:`Q_{\psi_i}(s,\omega) \to \min_j \bar Q_{\phi_j}(s,\omega,\tilde a) - \alpha\log\pi_\omega(\tilde a|s)`;
     * intra-Q (eq. 15): :math:`Q_{\phi_i}(s,\omega,a) \to r + \gamma(1-\text{terminated})\,[(1-\beta_\omega(s'))\bar Q_\psi(s',\omega) + \beta_\omega(s')\sum_{\omega'}\pi_\Omega(\omega'|s')\bar Q_\psi(s',\omega')]`,
-      with the exact :math:`\epsilon`-greedy expectation :math:`\pi_\Omega(\omega'|s') = \epsilon/n + (1-\epsilon)\,1[\omega'=\arg\max \bar Q_\psi(s',\cdot)]`
-      (:math:`\epsilon=0` gives :math:`V_\psi = \max_\omega \bar Q_\psi`, eq. 13) and :math:`\beta` from the current termination network, detached;
+      with the exact :math:`\epsilon`-greedy expectation :math:`\pi_\Omega(\omega'|s') = \epsilon/n + (1-\epsilon)\,1[\omega'=\arg\max Q_{\psi_1}(s',\cdot)]`:
+      the current policy over options, greedy on the *online* first inter-critic the option
+      selector acts with, weighting the target values :math:`\bar Q_\psi` (:math:`\epsilon=0`
+      and equal online and target critics give :math:`V_\psi = \max_\omega \bar Q_\psi`, eq. 13),
+      and :math:`\beta` from the current termination network, detached;
     * actor (eq. 16): :math:`\alpha\log\pi_\omega(\tilde a|s) - \min_j Q_{\phi_j}(s,\omega,\tilde a)` (online critics, their parameters detached);
     * termination (eq. 17): :math:`\beta_\omega(s')\,(Q_\psi(s',\omega) - \max_{\omega'} Q_\psi(s',\omega') + \xi)`, masked where
       ``terminated`` (no option continues there and :math:`Q_\psi` is never trained on terminal states).
@@ -77,7 +82,11 @@ class SoftOptionCriticLoss(LossModule):
     The modules passed as critics stay live: after construction their parameters share storage
     with the first member of each ensemble (:math:`Q_{\phi_1}`, :math:`Q_{\psi_1}`, initialised from
     them), so an option selector built on ``inter_qvalue_network`` acts on the trained
-    :math:`Q_{\psi_1}`. Build optimizers from ``loss.parameters()``, never from the modules.
+    :math:`Q_{\psi_1}`. Tensors shared with the actor or the termination network are the same
+    live tensors in every member (see ``separate_losses``; the second critic then differs from
+    the first only in its own tensors, e.g. the readout, which keeps one expert bank per layer
+    even with thousands of experts); their target copies move under ``SoftUpdate`` like the
+    others. Build optimizers from ``loss.parameters()``, never from the modules.
 
     Args:
         actor_network: ``ProbabilisticActor`` (TanhNormal, ``return_log_prob=True``) reading
@@ -100,10 +109,19 @@ class SoftOptionCriticLoss(LossModule):
         target_entropy: float, or ``"auto"`` (``-action_dim``, from ``action_spec`` or the actor's spec).
         action_spec: action spec for ``target_entropy="auto"``.
         balancing_coef: weight of the MoE balancing loss. Defaults to 0.01.
-        separate_losses: if ``True``, critic parameters shared with the actor or the termination
-            network (a shared expert bank) are detached in the critics, i.e. trained by the
-            actor/termination losses only; if ``False`` the critics get their own copies (as in
-            ``SACLoss``). Defaults to ``False``.
+        separate_losses: what the critic losses train of the tensors a critic shares with the
+            actor or the termination network (the modular option critic's expert banks and
+            gates, paper §4.3). Shared tensors are never copied: every ensemble member of the
+            critic reads the live tensor, so the module the option selector acts with is
+            exactly :math:`Q_{\psi_1}` after any number of updates. With ``False`` (default)
+            the critic's loss trains them too, so a shared expert bank learns from every
+            component that uses it (inter-option values, intra-option policies,
+            terminations). With ``True`` the shared expert (and other) tensors are detached in
+            the critics and trained by the actor and termination losses only, except the
+            tensors of MoE gates: each gate row routes one component and the critic's forward
+            only reaches its own rows, which no other loss trains. (Unlike ``SACLoss``, whose
+            critics get copies when ``False``: a copy would make the collector act on a
+            critic no loss fits.) Defaults to ``False``.
         reduction: ``"mean"`` (default) or ``"sum"`` over the batch.
         deactivate_vmap: loop over ensemble members instead of ``torch.vmap``.
 
@@ -226,21 +244,32 @@ class SoftOptionCriticLoss(LossModule):
         self.convert_to_functional(actor_network, "actor_network")
         self.convert_to_functional(termination_network, "termination_network")
         policy_params = list(actor_network.parameters()) + list(termination_network.parameters())
-        # SACLoss' ``separate_losses``: shared parameters become detached expansions in the critics.
-        compare_against = policy_params if separate_losses else None
+        sources = {
+            "actor_network_params": actor_network,
+            "termination_network_params": termination_network,
+        }
+        # Tensors shared with the actor or the termination network stay the live tensors in every
+        # ensemble member (compare_against: expanded views, not resampled copies); whether the
+        # critic's loss trains them is decided per forward (online_critic_params).
+        self.__dict__["_shared_tensors"] = {}
         for module, name in (
             (intra_qvalue_network, "intra_qvalue_network"),
             (inter_qvalue_network, "inter_qvalue_network"),
         ):
+            self.__dict__["_shared_tensors"][name] = find_shared_tensors(
+                module, sources, separate_losses
+            )
             self.convert_to_functional(
                 module,
                 name,
                 num_qvalue_nets,
                 create_target_params=True,
-                compare_against=compare_against,
+                compare_against=policy_params,
             )
             setup_first_member(self, name, module, set(policy_params))
+        self.separate_losses = separate_losses
         bind_first_members(self)
+        register_shared_state_dict_hooks(self)
 
         device = next(iter(self.parameters()), torch.empty(())).device
         log_alpha = torch.tensor(math.log(alpha_init), device=device)
@@ -400,15 +429,22 @@ class SoftOptionCriticLoss(LossModule):
         # Online critics on the data: each critic's own prediction, [num_q, *B].
         intra_pred, inter_pred = critic_predictions(self, tensordict, option)
         # Q_psi(s', .) (online, eq. 17) and bar Q_psi(s', .) (target, eq. 15), no gradient.
-        inter_next_online, inter_next_target = next_option_values(self, next_td)
+        inter_next_online, inter_next_policy, inter_next_target = next_option_values(self, next_td)
         # beta_omega(s') from the current termination network (s' and the option that was running).
         termination_prob, termination_balancing = next_termination_prob(self, next_td, option)
         balancing = balancing + termination_balancing
 
-        # eq. 15: exact expectation over the epsilon-greedy pi_Omega at s', beta detached.
+        # eq. 15: exact expectation over the epsilon-greedy pi_Omega at s' (greedy on the online
+        # Q_psi_1 the selector acts with) of the target values, beta detached.
         epsilon = self.epsilon
         intra_target = intra_option_target(
-            self, tensordict, inter_next_target, termination_prob, option, epsilon
+            self,
+            tensordict,
+            inter_next_target,
+            termination_prob,
+            option,
+            epsilon,
+            inter_next_policy,
         )
 
         # eq. 17 with detached online critics; terminal s' carry no termination decision.
