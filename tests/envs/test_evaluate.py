@@ -9,6 +9,8 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_options.envs import episode_returns, evaluate_modes, make_hidden_mode_env
+from torchrl_options.modules import make_option_agent
+from torchrl_options.modules.option_state import make_option_primer
 
 MODES = ["cartpole-balance", "cartpole-swingup"]
 
@@ -94,3 +96,99 @@ def test_bad_arguments_raise():
         ValueError, match=r"Unknown mode 'cartpole-spin'. Accepted: \['cartpole-balance'"
     ):
         evaluate_modes(None, env, modes=["cartpole-spin"])
+
+
+N_OPTIONS = 3
+
+
+def _option_env(seed=0, max_episode_steps=20):
+    env = make_hidden_mode_env(MODES, max_episode_steps=max_episode_steps, seed=seed)
+    env.append_transform(make_option_primer(N_OPTIONS))
+    return env
+
+
+def _moe_agent(env):
+    """Option agent whose actor is a noisy top-k MoE (gate noise on in train mode)."""
+    torch.manual_seed(0)
+    return make_option_agent(
+        env.observation_spec["observation"],
+        env.action_spec,
+        N_OPTIONS,
+        actor_backbone="moe",
+        num_experts=8,
+        k=2,
+        num_cells=16,
+        noisy_gating=True,
+        env=env,
+    )
+
+
+def _flags(module):
+    return {name: m.training for name, m in module.named_modules()}
+
+
+def test_noisy_gated_moe_agent_evaluates_identically_on_identically_seeded_envs():
+    agent = _moe_agent(_option_env())
+    policy = agent.policy
+    policy.train()  # as during collection: the noisy gate adds noise in train mode
+    seen = []
+
+    def record(module, args, out):
+        seen.append(
+            (
+                out["option"].clone(),
+                out["option_value"].argmax(-1),
+                out["is_init"].reshape(out["option"].shape) | out["option_terminated"],
+            )
+        )
+
+    handle = policy.selector.register_forward_hook(record)
+    try:
+        first = evaluate_modes(policy, _option_env(), num_episodes=2, max_steps=20)
+        second = evaluate_modes(policy, _option_env(), num_episodes=2, max_steps=20)
+    finally:
+        handle.remove()
+    assert first == second  # bit for bit: clean gate, greedy option, mean action
+    # the option is (re-)selected greedily at an episode start or a termination, never at random
+    reselected = [(opt[sel], greedy[sel]) for opt, greedy, sel in seen if sel.any()]
+    assert reselected and all(torch.equal(opt, greedy) for opt, greedy in reselected)
+
+
+@pytest.mark.parametrize("start", ["train", "eval", "mixed"])
+def test_evaluation_runs_in_eval_mode_and_restores_every_training_flag(start):
+    agent = _moe_agent(_option_env(max_episode_steps=5))
+    policy = agent.policy
+    policy.train(start == "train")
+    if start == "mixed":  # each submodule gets its own flag back, not the root's
+        policy.actor.eval()
+        policy.termination.module.train()
+    before = _flags(policy)
+    during = []
+    handle = policy.actor.register_forward_hook(lambda m, a, o: during.append(_flags(policy)))
+    try:
+        evaluate_modes(policy, _option_env(max_episode_steps=5), num_episodes=1, max_steps=5)
+    finally:
+        handle.remove()
+    assert during and all(not any(flags.values()) for flags in during), during[0]
+    assert _flags(policy) == before
+
+
+def test_training_flags_are_restored_when_the_evaluation_raises():
+    class _Broken(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = torch.nn.Linear(1, 1)
+            self.inner.eval()
+
+        def forward(self, observation):
+            raise RuntimeError("broken policy")
+
+    policy = TensorDictModule(_Broken(), in_keys=["observation"], out_keys=["action"])
+    policy.train()
+    policy.module.inner.eval()
+    before = _flags(policy)
+    env = make_hidden_mode_env(MODES, max_episode_steps=5, seed=0)
+    with pytest.raises(RuntimeError, match="broken policy"):
+        evaluate_modes(policy, env, num_episodes=1, max_steps=5)
+    assert _flags(policy) == before and policy.training and not policy.module.inner.training
+    assert env.fixed_mode is None

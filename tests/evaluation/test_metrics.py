@@ -30,21 +30,45 @@ def test_average_performance_rejects_an_incomplete_final_row():
         average_performance([[0.5, np.nan]])
 
 
-def test_forgetting_is_own_end_minus_final_over_the_first_tasks():
-    # task 0: 0.8 - 0.2 = 0.6; task 1: 0.9 - 0.9 = 0; the last task is left out.
-    np.testing.assert_allclose(forgetting(R, per_task=True), [0.6, 0.0])
-    assert forgetting(R) == pytest.approx(0.3)
-    assert backward_transfer(R) == pytest.approx(-0.3)
+def test_forgetting_is_continual_worlds_own_end_minus_final_over_all_tasks():
+    # task 0: 0.8 - 0.2 = 0.6; task 1: 0.9 - 0.9 = 0; task 2 (last): 0, still in the mean.
+    np.testing.assert_allclose(forgetting(R, per_task=True), [0.6, 0.0, 0.0])
+    assert forgetting(R) == pytest.approx(0.6 / 3)
     assert forgetting([[0.4]]) == 0.0
 
 
+def test_forgetting_and_backward_transfer_on_a_2x2_matrix_by_hand():
+    R2 = [[0.8, 0.1], [0.5, 0.9]]
+    # Continual World: ((0.8 - 0.5) + 0) / 2 tasks; GEM: (0.5 - 0.8) / (2 - 1) tasks.
+    assert forgetting(R2) == pytest.approx(0.15)
+    assert backward_transfer(R2) == pytest.approx(-0.3)
+    np.testing.assert_allclose(forgetting(R2, per_task=True), [0.3, 0.0])
+    np.testing.assert_allclose(backward_transfer(R2, per_task=True), [-0.3])
+
+
+def test_backward_transfer_is_gems_final_minus_own_end_over_the_first_tasks():
+    # task 0: 0.2 - 0.8 = -0.6; task 1: 0.9 - 0.9 = 0; the last task is left out.
+    np.testing.assert_allclose(backward_transfer(R, per_task=True), [-0.6, 0.0])
+    assert backward_transfer(R) == pytest.approx(-0.3)
+    # BWT = -F N / (N - 1): the two differ in sign and normaliser only
+    assert backward_transfer(R) == pytest.approx(-forgetting(R) * 3 / 2)
+
+
+def test_backward_transfer_of_a_single_task_is_undefined():
+    assert np.isnan(backward_transfer([[0.4]]))
+    assert backward_transfer([[0.4]], per_task=True).shape == (0,)
+
+
 def test_negative_forgetting_when_a_task_improves_later():
-    assert forgetting([[0.2, 0.0], [0.5, 0.9]]) == pytest.approx(-0.3)
+    assert forgetting([[0.2, 0.0], [0.5, 0.9]]) == pytest.approx(-0.15)
+    assert backward_transfer([[0.2, 0.0], [0.5, 0.9]]) == pytest.approx(0.3)
 
 
 def test_forgetting_needs_a_square_matrix():
     with pytest.raises(ValueError, match="square"):
         forgetting(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="square"):
+        backward_transfer(np.zeros((2, 3)))
 
 
 def test_area_under_curve_by_hand():
@@ -95,6 +119,13 @@ def test_performance_matrix_from_per_stage_evaluations():
 def test_continual_metrics_summary():
     out = continual_metrics(R, [[0.5, 1.0]] * 3, [[0.0, 1.0]] * 3)
     assert out == pytest.approx(
-        {"average_performance": 1.8 / 3, "forgetting": 0.3, "forward_transfer": 0.5}
+        {
+            "average_performance": 1.8 / 3,
+            "forgetting": 0.2,
+            "backward_transfer": -0.3,
+            "forward_transfer": 0.5,
+        }
     )
-    assert set(continual_metrics(R)) == {"average_performance", "forgetting"}
+    assert set(continual_metrics(R)) == {"average_performance", "forgetting", "backward_transfer"}
+    single = continual_metrics([[0.4]])
+    assert single["forgetting"] == 0.0 and np.isnan(single["backward_transfer"])

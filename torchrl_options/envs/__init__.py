@@ -8,7 +8,7 @@ from torchrl_options.envs.access import (
     unwrap_env,
 )
 from torchrl_options.envs.builders import make_dm_control_env, make_hidden_mode_env
-from torchrl_options.envs.evaluate import episode_returns, evaluate_modes
+from torchrl_options.envs.evaluate import episode_returns, eval_mode, evaluate_modes
 from torchrl_options.envs.hidden_mode import MODE_ONE_HOT_KEY, HiddenModeDMControlEnv
 from torchrl_options.envs.mode_chain import ModeChain, check_prior, check_transition_matrix
 from torchrl_options.envs.modes import Mode, available_tasks, parse_mode, parse_modes
@@ -32,6 +32,7 @@ __all__ = [
     "env_fixed_mode",
     "env_mode_names",
     "episode_returns",
+    "eval_mode",
     "evaluate_modes",
     "load_mode_state_dict",
     "make_dm_control_env",

@@ -1,17 +1,19 @@
 """Deterministic evaluation of a policy on each mode of a hidden-mode env.
 
 Produces one row of the continual performance matrix R[i, ·] (DESIGN.md §5): the mean
-return of each mode, with the policy's exploration off
-(``set_exploration_type(ExplorationType.DETERMINISTIC)``). Episodes run through
-``env.rollout`` so that env transforms such as a ``TensorDictPrimer`` carrying the option
-keep working.
+return of each mode, measured with the clean policy: exploration off
+(``set_exploration_type(ExplorationType.DETERMINISTIC)``: greedy option, mean action) and the
+policy in eval mode (no noisy top-k gate noise), its modules' ``training`` flags restored
+afterwards. Episodes run through ``env.rollout`` so that env transforms such as a
+``TensorDictPrimer`` carrying the option keep working.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -23,7 +25,7 @@ from torchrl_options.envs.access import env_fixed_mode, env_mode_names
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["evaluate_modes", "episode_returns"]
+__all__ = ["evaluate_modes", "episode_returns", "eval_mode"]
 
 
 def episode_returns(rollout: TensorDictBase, reward_key: Any = ("next", "reward")) -> torch.Tensor:
@@ -45,6 +47,37 @@ def episode_returns(rollout: TensorDictBase, reward_key: Any = ("next", "reward"
     return returns.reshape(-1).to(torch.float64)
 
 
+@contextmanager
+def eval_mode(policy: Any) -> Iterator[None]:
+    """``policy.eval()`` for the block, then every submodule's own ``training`` flag back.
+
+    Each module's flag is saved, not only the root's: a policy may mix train- and eval-mode
+    submodules (e.g. a frozen part kept in eval mode), which ``policy.train(flag)`` would
+    overwrite. Restored on exceptions too. A policy that is not an ``nn.Module`` (or
+    ``None``) is left alone.
+
+    Examples:
+        >>> import torch
+        >>> net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout())
+        >>> _ = net[1].eval()
+        >>> with eval_mode(net):
+        ...     print(net.training, net[1].training)
+        False False
+        >>> net.training, net[1].training
+        (True, False)
+    """
+    if not isinstance(policy, torch.nn.Module):
+        yield
+        return
+    flags = [(module, module.training) for module in policy.modules()]
+    policy.eval()
+    try:
+        yield
+    finally:
+        for module, training in flags:
+            module.training = training
+
+
 def evaluate_modes(
     policy: Callable[[TensorDictBase], TensorDictBase] | None,
     env: EnvBase | Callable[[], EnvBase],
@@ -52,7 +85,13 @@ def evaluate_modes(
     num_episodes: int = 5,
     max_steps: int = 1000,
 ) -> dict[str, float]:
-    """Mean deterministic return of ``policy`` on each mode.
+    """Mean deterministic return of ``policy`` on each mode, with the policy in eval mode.
+
+    Episodes run with the clean policy of DESIGN.md §5: under
+    ``ExplorationType.DETERMINISTIC`` (greedy option, mean action) and, if it is an
+    ``nn.Module``, in eval mode (``policy.eval()``: no noisy top-k gate noise). Every
+    submodule's ``training`` flag is restored afterwards, each to its own previous value
+    (also when an exception is raised), so a policy in train mode stays in train mode.
 
     For each mode the env is fixed to it (``fix_mode``, dispatched to every worker of a
     batched env), ``ceil(num_episodes / batch)`` rollouts of ``max_steps`` steps run with
@@ -61,7 +100,8 @@ def evaluate_modes(
     restored afterwards; frames run under a fixed mode do not advance a schedule.
 
     Args:
-        policy: a TensorDictModule reading ``observation`` (``None``: random actions).
+        policy: a TensorDictModule reading ``observation`` (``None``: random actions). An
+            ``nn.Module`` policy is put in eval mode for the evaluation only.
         env: a hidden-mode env (possibly transformed/batched), or a zero-argument factory
             of one (built here and closed at the end).
         modes: names or indices to evaluate; ``None``: all modes of the env.
@@ -100,7 +140,11 @@ def evaluate_modes(
         batch = max(1, math.prod(env.batch_size))
         results: dict[str, float] = {}
         try:
-            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            with (
+                eval_mode(policy),
+                set_exploration_type(ExplorationType.DETERMINISTIC),
+                torch.no_grad(),
+            ):
                 for index in indices:
                     env.fix_mode(index)
                     returns = []

@@ -2,6 +2,9 @@
 
 ``R[i, j]`` is the evaluation return on task ``j`` after training on task ``i``
 (DESIGN.md §5; Lopez-Paz & Ranzato 2017 "GEM"; Wołczyk et al. 2021 "Continual World").
+Each metric is named for its source's definition: :func:`forgetting` is Continual World's
+(own-end minus final, mean over all ``N`` tasks), :func:`backward_transfer` GEM's (final
+minus own-end, mean over the first ``N-1``).
 All functions are pure, take array-likes (numpy, torch, lists) and return floats or numpy
 arrays. Normalise returns to [0, 1] first (:func:`normalize_returns`; dm_control rewards
 are in [0, 1] per step, so an episode of ``T`` agent steps with frame skip ``k`` has the
@@ -114,34 +117,78 @@ def average_performance(R: Any) -> float:
 
 
 def forgetting(R: Any, *, per_task: bool = False) -> float | np.ndarray:
-    """Forgetting ``F_j = R[j, j] - R[T-1, j]``, averaged over the first ``T-1`` tasks.
+    """Continual World's forgetting: own-end minus final return, averaged over all N tasks.
 
-    ``R[j, j]`` is the return at the end of task ``j``'s own training, ``R[T-1, j]`` the
-    final one (Continual World's ``p_j(j Δ) - p_j(T)``). The last task cannot be forgotten
-    yet and is left out of the mean (as in GEM's BWT); one task gives 0. Positive values
-    mean forgetting.
+    Wołczyk et al. (2021, "Continual World") define the forgetting of task ``i`` as
+    ``F_i = p_i(i Δ) - p_i(N Δ)``, its performance at the end of its own training minus its
+    final performance, i.e. ``F_i = R[i, i] - R[N-1, i]``, and report the mean over **all**
+    ``N`` tasks, ``F = 1/N Σ_i F_i``; the last task, just trained, contributes 0. Positive
+    values mean forgetting, negative ones that a task improved later. One task gives 0.
+    (GEM's normaliser ``1/(N-1)`` and sign belong to :func:`backward_transfer`.)
 
     Args:
-        R: square ``[T, T]`` matrix.
+        R: square ``[N, N]`` matrix, ``R[i, j]`` the return on task ``j`` after training on
+            task ``i`` (only the diagonal and the last row are read).
 
     Keyword Args:
-        per_task (bool): return the ``T-1`` values instead of their mean.
+        per_task (bool): return the ``N`` values ``F_i`` (the last one 0) instead of their
+            mean. Defaults to ``False``.
+
+    Returns:
+        ``F`` as a float, or the ``[N]`` array of ``F_i``.
 
     Examples:
-        >>> round(forgetting([[0.8, 0.0, 0.0], [0.6, 0.9, 0.0], [0.2, 0.9, 0.7]]), 6)
-        0.3
+        >>> R = [[0.8, 0.1], [0.5, 0.9]]
+        >>> round(forgetting(R), 6)  # ((0.8 - 0.5) + (0.9 - 0.9)) / 2
+        0.15
+        >>> forgetting(R, per_task=True).round(6).tolist()
+        [0.3, 0.0]
+        >>> forgetting([[0.4]])
+        0.0
     """
     R = _square(R)
-    T = R.shape[0]
-    values = np.diag(R)[: T - 1] - R[T - 1, : T - 1]
+    N = R.shape[0]
+    values = np.diag(R) - R[N - 1]
+    values[N - 1] = 0.0  # the last task's own end is the final evaluation
     if per_task:
         return values
-    return float(values.mean()) if T > 1 else 0.0
+    return float(values.mean())
 
 
-def backward_transfer(R: Any) -> float:
-    """GEM's backward transfer ``BWT = mean_j<T-1 (R[T-1, j] - R[j, j]) = -forgetting(R)``."""
-    return -float(forgetting(R))
+def backward_transfer(R: Any, *, per_task: bool = False) -> float | np.ndarray:
+    """GEM's backward transfer: final minus own-end return, averaged over the first N-1 tasks.
+
+    Lopez-Paz & Ranzato (2017, "Gradient Episodic Memory"):
+    ``BWT = 1/(N-1) Σ_{i<N-1} (R[N-1, i] - R[i, i])``. Negative values mean forgetting,
+    positive ones that later tasks improved earlier ones. The last task is left out (it has
+    no later training), so ``BWT = -F N / (N-1)`` with ``F`` Continual World's
+    :func:`forgetting`. Undefined for one task: NaN (as :func:`forward_transfer` for a task
+    without room to transfer).
+
+    Args:
+        R: square ``[N, N]`` matrix, ``R[i, j]`` the return on task ``j`` after training on
+            task ``i`` (only the diagonal and the last row are read).
+
+    Keyword Args:
+        per_task (bool): return the ``N-1`` values ``R[N-1, i] - R[i, i]`` instead of their
+            mean. Defaults to ``False``.
+
+    Returns:
+        ``BWT`` as a float (NaN when ``N = 1``), or the ``[N-1]`` array of per-task values.
+
+    Examples:
+        >>> R = [[0.8, 0.1], [0.5, 0.9]]
+        >>> round(backward_transfer(R), 6)  # (0.5 - 0.8) / 1
+        -0.3
+        >>> backward_transfer([[0.4]])
+        nan
+    """
+    R = _square(R)
+    N = R.shape[0]
+    values = R[N - 1, : N - 1] - np.diag(R)[: N - 1]
+    if per_task:
+        return values
+    return float(values.mean()) if N > 1 else float("nan")
 
 
 def area_under_curve(values: Any, steps: Any = None) -> float:
@@ -232,14 +279,25 @@ def continual_metrics(
     *,
     steps: Sequence[Any] | None = None,
 ) -> dict[str, float]:
-    """The DESIGN.md §5 summary: average performance, forgetting and (if curves) FT.
+    """The DESIGN.md §5 summary: average performance, forgetting, backward transfer, FT.
+
+    ``forgetting`` is Continual World's (:func:`forgetting`, mean over all ``N`` tasks),
+    ``backward_transfer`` GEM's (:func:`backward_transfer`, mean over the first ``N-1``,
+    NaN for one task); ``forward_transfer`` (Continual World's, :func:`forward_transfer`)
+    only when both ``curves`` and ``reference_curves`` are given.
 
     Examples:
         >>> out = continual_metrics([[1.0, 0.0], [0.5, 0.9]])
         >>> round(out["average_performance"], 3), round(out["forgetting"], 3)
-        (0.7, 0.5)
+        (0.7, 0.25)
+        >>> round(out["backward_transfer"], 3)
+        -0.5
     """
-    out = {"average_performance": average_performance(R), "forgetting": float(forgetting(R))}
+    out = {
+        "average_performance": average_performance(R),
+        "forgetting": float(forgetting(R)),
+        "backward_transfer": float(backward_transfer(R)),
+    }
     if curves is not None and reference_curves is not None:
         out["forward_transfer"] = float(forward_transfer(curves, reference_curves, steps=steps))
     return out
