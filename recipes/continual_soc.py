@@ -29,6 +29,17 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (before dm_control is imported)
+# Launched jobs (hydra's submitit launcher, ray workers) unpickle this folder's modules.
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    dict.fromkeys(  # this folder first, once
+        p
+        for p in (
+            os.path.dirname(os.path.abspath(__file__)),
+            *os.environ.get("PYTHONPATH", "").split(os.pathsep),
+        )
+        if p
+    )
+)
 
 import logging  # noqa: E402
 import sys
@@ -52,10 +63,13 @@ from continual_soc_updaters import make_target_updater, make_updater
 from continual_soc_utils import (
     ConfigError,
     is_option_algo,
+    learner_device,
+    load_replay_buffer_state,
     make_agent,
     make_collector,
     make_env,
     make_replay_buffer,
+    task_names,
     uses_mer,
     validate_config,
 )
@@ -67,7 +81,7 @@ from torchrl_options.checkpoint import (
     save_checkpoint,
     set_rng_states,
 )
-from torchrl_options.envs import evaluate_modes
+from torchrl_options.envs import eval_mode, evaluate_modes
 from torchrl_options.evaluation import plot_learning_curves, plot_performance_matrix
 from torchrl_options.modules import moe_expert_usage
 from torchrl_options.modules.option_stats import option_log_dict
@@ -89,9 +103,11 @@ def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / "checkpoint.pt"
-    tasks = [str(t) for t in cfg.env.tasks]
+    # the modes' own names (as the hidden-mode env gives them), also for physics-mode dicts
+    tasks = task_names(cfg)
     frames_per_task = int(cfg.env.frames_per_task)
     total_frames = frames_per_task * len(tasks)
+    device = learner_device(cfg)  # networks, loss, replay storage, collected batches
     # Small networks at batch 1-256: one thread is fastest, and never oversubscribes a small CPU.
     torch.set_num_threads(int(cfg.num_threads))
     torch.manual_seed(int(cfg.seed))
@@ -110,6 +126,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     checkpoint = None
     if cfg.resume and ckpt_path.exists():
         checkpoint = load_checkpoint(ckpt_path)
+        saved_tasks = list(checkpoint["progress"]["curves"])
+        if saved_tasks != tasks:
+            raise ConfigError(
+                f"resume=true: the checkpoint in {run_dir} was trained on tasks {saved_tasks}, "
+                f"but env.tasks names {tasks}"
+            )
         state.update(checkpoint["progress"])
         log.info("resuming from %s at frame %d", ckpt_path, state["frames"])
     elif cfg.resume:
@@ -125,7 +147,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         agent.loss.load_state_dict(checkpoint["loss"])
         agent.policy.load_state_dict(checkpoint["policy"])
         updater.load_state_dict(checkpoint["updater"])
-        buffer.load_state_dict(checkpoint["buffer"])
+        load_replay_buffer_state(buffer, checkpoint["buffer"])  # onto the storage's device
         set_rng_states(checkpoint["rng"])
         resume_info = {
             "resumed_from_frames": state["frames"],
@@ -181,7 +203,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             for _ in range(int(cfg.optim.updates_per_batch)):
                 if uses_mer(cfg.algo):
                     # MER's "current batch": drawn from the newest data; memories from the reservoir.
-                    index = torch.randint(flat.shape[0], (int(cfg.optim.batch_size),))
+                    index = torch.randint(
+                        flat.shape[0], (int(cfg.optim.batch_size),), device=flat.device
+                    )
                     batch = flat[index]
                 else:
                     batch = buffer.sample()
@@ -204,7 +228,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         if logs:
             for key in logs[0]:
                 scalars[f"train/{key}"] = (
-                    torch.stack([entry[key].float() for entry in logs]).mean().item()
+                    # an entry may be a CPU placeholder (e.g. NaN) among the device's tensors
+                    torch.stack([entry[key].detach().float().to(device) for entry in logs])
+                    .mean()
+                    .item()
                 )
         if agent.selector is not None:
             scalars["train/epsilon"] = float(agent.selector.eps)
@@ -254,7 +281,7 @@ def finish(
     cfg, run_dir: Path, agent, eval_env, buffer, state, run_logger: RunLogger, wall_time: float
 ) -> dict:
     """Performance matrix, continual metrics, plots, summary table."""
-    tasks = [str(t) for t in cfg.env.tasks]
+    tasks = task_names(cfg)
     evaluations = [state["rows"][str(i)] for i in range(len(tasks))]
     results = continual_results(
         evaluations,
@@ -281,8 +308,10 @@ def finish(
     usage_png = None
     if len(buffer) and is_option_algo(cfg.algo):
         sample = buffer[: min(len(buffer), 2048)].clone()
-        sample["option"] = torch.arange(sample.shape[0]) % int(cfg.model.num_options)
-        with torch.no_grad():
+        sample["option"] = torch.arange(sample.shape[0], device=sample.device) % int(
+            cfg.model.num_options
+        )
+        with torch.no_grad(), eval_mode(agent.networks["actor"]):  # clean (noise-free) routing
             agent.networks["actor"](sample)
         usage_png = plot_expert_usage(
             moe_expert_usage(agent.networks["actor"]),
@@ -328,11 +357,11 @@ def finish(
 def main(cfg: DictConfig) -> None:
     try:
         validate_config(cfg)
+        train(cfg, Path(cfg.run_dir))  # raises ConfigError on a checkpoint of other tasks
     except ConfigError as err:
         # One line and exit code 2, like a command-line usage error.
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    train(cfg, Path(cfg.run_dir))
 
 
 if __name__ == "__main__":

@@ -95,7 +95,7 @@ def buffer_fingerprint(buffer) -> str:
         data = buffer[:]
         for key in sorted(data.keys(True, True), key=str):
             digest.update(str(key).encode())
-            digest.update(data.get(key).contiguous().numpy().tobytes())
+            digest.update(data.get(key).contiguous().cpu().numpy().tobytes())
     return digest.hexdigest()
 
 
@@ -205,7 +205,10 @@ def continual_results(
     """R (raw and normalised by the dm_control return range) and the DESIGN.md §5 metrics.
 
     * ``average_performance``: mean of the final row of the normalised R;
-    * ``forgetting``: mean over all but the last task of R[j, j] - R[T-1, j];
+    * ``forgetting``: Continual World's, mean over all N tasks of R[i, i] - R[N-1, i] (the last
+      task contributes 0; positive = forgotten);
+    * ``backward_transfer``: GEM's BWT, mean over the first N-1 tasks of R[N-1, i] - R[i, i]
+      (negative = forgotten); ``None`` for one task;
     * ``forward_transfer``: Continual World's normalised form against reference single-task
       runs (``eval.reference_runs``); ``None`` when no reference is given;
     * ``forward_transfer_zero_shot``: GEM's FWT, mean of R[i-1, i] - R_init[i] (the next task's
@@ -235,6 +238,10 @@ def continual_results(
     metrics: dict[str, Any] = {
         "average_performance": summary["average_performance"],
         "forgetting": summary["forgetting"],
+        # NaN (undefined) for a single task: None, as the other n/a metrics
+        "backward_transfer": (
+            summary["backward_transfer"] if math.isfinite(summary["backward_transfer"]) else None
+        ),
         "forward_transfer": summary.get("forward_transfer"),  # None without reference runs
         "forward_transfer_zero_shot": None,
     }
@@ -262,6 +269,7 @@ def record_episode_video(
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    from torchrl_options.envs import eval_mode
     from torchrl_options.envs.access import unwrap_env
 
     base = unwrap_env(eval_env)
@@ -273,7 +281,12 @@ def record_episode_video(
 
     eval_env.fix_mode(task)
     try:
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        # the clean policy, as evaluate_modes: no gate noise, greedy option, mean action
+        with (
+            eval_mode(policy),
+            set_exploration_type(ExplorationType.DETERMINISTIC),
+            torch.no_grad(),
+        ):
             eval_env.rollout(max_steps, policy, callback=capture, break_when_any_done=True)
     finally:
         eval_env.fix_mode(None)

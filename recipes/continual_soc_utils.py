@@ -6,12 +6,15 @@ recipe, the construction of each part here. Reusable parts come from the package
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import logging
+from collections.abc import Mapping
 from typing import Any
 
-from omegaconf import DictConfig
+import torch
+from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
@@ -19,7 +22,13 @@ from torchrl.modules import MLP, ProbabilisticActor
 from torchrl.objectives import LossModule, SACLoss
 
 from torchrl_options.data import ReservoirWriter
-from torchrl_options.envs import ContinualSchedule, make_hidden_mode_env, parse_modes
+from torchrl_options.envs import (
+    ContinualSchedule,
+    Mode,
+    make_hidden_mode_env,
+    parse_mode,
+    parse_modes,
+)
 from torchrl_options.modules import (
     make_intra_option_critic,
     make_modular_option_heads,
@@ -54,6 +63,55 @@ def uses_moe(cfg: DictConfig) -> bool:
     return "moe" in cfg.algo or bool(cfg.modular)
 
 
+def task_descriptions(cfg: DictConfig) -> list[Any]:
+    """``env.tasks`` as plain Python (str / dict / list), as :func:`parse_mode` takes them."""
+    tasks = cfg.env.tasks
+    if OmegaConf.is_config(tasks):
+        tasks = OmegaConf.to_container(tasks, resolve=True)
+    if isinstance(tasks, (str, Mapping)) or not isinstance(tasks, (list, tuple)):
+        raise ConfigError(
+            f"env.tasks must be a list of tasks, e.g. [cartpole-balance], got {tasks!r}"
+        )
+    return list(tasks)
+
+
+def resolve_tasks(cfg: DictConfig) -> list[Mode]:
+    """The modes of ``env.tasks`` (names, physics and reward changes), in schedule order."""
+    return parse_modes(task_descriptions(cfg))
+
+
+def task_names(cfg: DictConfig) -> list[str]:
+    """The names of ``env.tasks``'s modes, as the hidden-mode env names them (results, plots,
+    logger keys): ``"cartpole-balance"``, ``"cartpole-balance_left"`` (a reward mode),
+    ``"cartpole-balance[gravity=(0.0, 0.0, -4.9)]"`` (a physics mode), or a dict's ``name``."""
+    return [mode.name for mode in resolve_tasks(cfg)]
+
+
+def learner_device(cfg: DictConfig) -> torch.device:
+    """``cfg.device`` as a ``torch.device``: networks, loss, replay storage, collector."""
+    return torch.device(str(cfg.device))
+
+
+def _check_device(value: Any) -> None:
+    try:
+        device = torch.device(str(value))
+    except (RuntimeError, TypeError, ValueError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"device={value!r} is not a torch device: {reason}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={value} but CUDA is not available (torch.cuda.is_available() is False); "
+                "use device=cpu"
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"device={value} but only {torch.cuda.device_count()} CUDA device(s) are visible"
+            )
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device={value} but MPS is not available; use device=cpu")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` naming the first bad key and the accepted values."""
 
@@ -67,16 +125,20 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError(
             f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
         )
-    tasks = list(cfg.env.tasks)
+    _check_device(cfg.device)
+    tasks = task_descriptions(cfg)
     if not tasks:
         raise ConfigError("env.tasks must list at least one task, e.g. [cartpole-balance]")
     try:
-        parse_modes(tasks)
+        names = [parse_mode(task).name for task in tasks]
     except (ValueError, KeyError, TypeError) as err:
         raise ConfigError(f"env.tasks: {err}") from None
-    if len(set(map(str, tasks))) != len(tasks):
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        # compared by mode name: two spellings of one mode are one task
         raise ConfigError(
-            f"env.tasks must not repeat a task (one pass, never revisited), got {tasks}"
+            f"env.tasks must not repeat a task (one pass, never revisited), got {names}; "
+            f"repeated: {repeated}"
         )
     for key, value in (
         ("env.frames_per_task", cfg.env.frames_per_task),
@@ -158,14 +220,15 @@ def make_env(
     together, e.g. when resuming) are skipped. Option algos get the option-state primer
     (DESIGN.md §3) appended.
     """
-    tasks = list(cfg.env.tasks)
+    modes = resolve_tasks(cfg)
     stages = None
     if schedule:
         per_worker = int(cfg.env.frames_per_task) // num_workers
-        stages = ContinualSchedule([(task, per_worker) for task in tasks])
+        # stages by mode index: a mode given as a dict (physics change, name=) has no other key
+        stages = ContinualSchedule([(index, per_worker) for index in range(len(modes))])
         stages.advance(start_frames // num_workers)
     env = make_hidden_mode_env(
-        tasks,
+        modes,
         schedule=stages,
         observable_mode=bool(cfg.env.observable_mode),
         max_episode_steps=int(cfg.env.max_episode_steps),
@@ -214,7 +277,24 @@ def _sac_qvalue(obs_dim: int, action_dim: int, hidden: int) -> TensorDictModule:
 
 
 def make_agent(cfg: DictConfig, env) -> Agent:
-    """Networks and loss for ``cfg.algo`` (see the recipe's docstring for the algos)."""
+    """Networks and loss for ``cfg.algo`` (see the recipe's docstring for the algos), on
+    ``cfg.device``.
+
+    Built on the CPU, then moved: ``loss.to(device)`` moves the parameters in place (the loss
+    holds the very tensors of the policy's networks, so the collector's policy keeps acting
+    with the trained weights; ``SoftOptionCriticLoss._apply`` rebinds its critic ensembles),
+    and ``policy.to(device)`` the policy's own buffers. Build optimizers after this.
+    """
+    agent = _build_agent(cfg, env)
+    device = learner_device(cfg)
+    agent.loss.to(device)
+    agent.policy.to(device)
+    for network in agent.networks.values():
+        network.to(device)
+    return agent
+
+
+def _build_agent(cfg: DictConfig, env) -> Agent:
     obs_spec = env.observation_spec["observation"]
     obs_dim = obs_spec.shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
@@ -292,16 +372,21 @@ def make_agent(cfg: DictConfig, env) -> Agent:
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """Reservoir memory for MER algos (uniform over everything seen), FIFO otherwise."""
+    """Reservoir memory for MER algos (uniform over everything seen), FIFO otherwise.
+
+    The storage lives on ``cfg.device`` (as in TorchRL's sota recipes): written batches are
+    cast there and sampled batches come from there.
+    """
+    device = learner_device(cfg)
     if uses_mer(cfg.algo):
         return TensorDictReplayBuffer(
-            storage=LazyTensorStorage(int(cfg.mer.memory_size)),
+            storage=LazyTensorStorage(int(cfg.mer.memory_size), device=device),
             writer=ReservoirWriter(seed=int(cfg.seed)),
             sampler=RandomSampler(),
             batch_size=int(cfg.optim.batch_size),
         )
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(cfg.optim.buffer_size)),
+        storage=LazyTensorStorage(int(cfg.optim.buffer_size), device=device),
         sampler=RandomSampler(),
         batch_size=int(cfg.optim.batch_size),
     )
@@ -333,17 +418,79 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     ]
     common = {"frames_per_batch": frames_per_batch, "total_frames": remaining}
     if cfg.collector.backend == "ray":
+        import os
+
         from torchrl.collectors.distributed import RayCollector
 
-        return RayCollector(factories, policy, num_collectors=workers, **common)
+        # sync=True: each batch holds frames_per_batch / num_workers frames from every worker (as
+        # MultiSyncCollector), so the workers' task schedules switch task at the same frame.
+        # No RAY_ADDRESS: a new local Ray runtime (even if a `ray start` cluster is up) with a CPU
+        # per worker and no dashboard, shut down by collector.shutdown(); with RAY_ADDRESS the
+        # workers are actors on that cluster. Workers unpickle make_env from this module, so they
+        # get this folder on their PYTHONPATH.
+        here = os.path.dirname(os.path.abspath(__file__))
+        pythonpath = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
+        ray_init = {
+            "include_dashboard": False,
+            "runtime_env": {"env_vars": {"PYTHONPATH": pythonpath}},
+        }
+        if not os.environ.get("RAY_ADDRESS"):
+            ray_init.update(address="local", num_cpus=max(workers, os.cpu_count() or 1))
+        gpus = 1.0 / workers if learner_device(cfg).type == "cuda" else 0
+        collector = RayCollector(
+            factories,
+            policy,
+            num_collectors=workers,
+            sync=True,
+            ray_init_config=ray_init,
+            remote_configs={"num_cpus": 1, "num_gpus": gpus},
+            **common,
+        )
+        collector.update_policy_weights_()  # starts the weight sync (else torchrl warns)
+        return collector
     if cfg.collector.backend == "distributed":
         from torchrl.collectors.distributed import DistributedCollector
 
         # launcher "mp": processes on this machine over torch.distributed (gloo); "submitit":
-        # SLURM jobs across machines (pip install submitit).
+        # SLURM jobs across machines (submitit: pip install -e ".[slurm]").
         return DistributedCollector(
             factories, policy, launcher=str(cfg.collector.launcher), sync=True, **common
         )
+    # env, policy and collected batches all on cfg.device (the env is built there too), so the
+    # collector neither copies the policy nor casts data between steps.
+    device = learner_device(cfg)
+    devices = {
+        "device": device,
+        "env_device": device,
+        "policy_device": device,
+        "storing_device": device,
+    }
     if workers == 1:
-        return Collector(factories[0](), policy, **common)
-    return MultiSyncCollector(factories, policy, **common)
+        return Collector(factories[0](), policy, **common, **devices)
+    return MultiSyncCollector(factories, policy, **common, **devices)
+
+
+def load_replay_buffer_state(buffer: TensorDictReplayBuffer, state: dict[str, Any]) -> None:
+    """``buffer.load_state_dict(state)`` with the stored transitions on the storage's device.
+
+    Checkpoints are loaded onto the CPU (``load_checkpoint``); an empty ``LazyTensorStorage``
+    would keep the loaded tensors where they are, whatever its ``device``.
+    """
+    device = getattr(buffer.storage, "device", None)
+    storage_state = state.get("_storage")
+    if device is None or device == "auto" or not isinstance(storage_state, Mapping):
+        buffer.load_state_dict(state)
+        return
+
+    def to_device(value: Any) -> Any:
+        if isinstance(value, torch.Tensor):
+            return value.to(device)
+        if isinstance(value, dict):
+            # copy.copy keeps a state dict's attributes (a TensorDict's batch size: _metadata)
+            value = copy.copy(value)
+            for key, item in value.items():
+                value[key] = to_device(item)
+        return value
+
+    moved = to_device(storage_state["_storage"])
+    buffer.load_state_dict({**state, "_storage": {**storage_state, "_storage": moved}})

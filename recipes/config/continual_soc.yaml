@@ -5,13 +5,15 @@
 algo: soc_moe_mer        # sac | sac_mer | soc | soc_moe | soc_moe_mer (the paper's method)
 modular: false           # modular option critic (paper §4.3): per-component gates at every layer
 seed: 0
-device: cpu
+device: cpu              # networks, loss, replay storage, collector and envs (cuda, cuda:1, ...)
 num_threads: 1          # torch threads (small networks: 1 is fastest on CPU)
-run_dir: runs/continual_soc/${now:%Y-%m-%d_%H-%M-%S}
+run_dir: ${hydra:runtime.output_dir} # hydra.run.dir below; one per job in a sweep (hydra.sweep)
 resume: false            # continue the run in run_dir from its last checkpoint
 
 env:
   tasks: [cartpole-balance, cartpole-balance_sparse, cartpole-swingup]   # one pass, in order
+  # also reward modes (cartpole-balance_left) and physics-mode dicts, named as parse_mode names
+  # them: 'env.tasks=[cartpole-balance,{base:cartpole-balance,gravity:[0,0,-4.9]}]' (name: to rename)
   frames_per_task: 8000  # agent steps per task
   frame_skip: 4          # action repeat
   max_episode_steps: 250 # agent steps (1000 physics steps / frame_skip)
@@ -79,7 +81,7 @@ checkpoint:
 
 hydra:
   run:
-    dir: ${run_dir}
+    dir: runs/continual_soc/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: runs/multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

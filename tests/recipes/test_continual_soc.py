@@ -62,7 +62,12 @@ def recipe():
 def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
     R = np.asarray(results["R"], dtype=float)
     assert R.shape == (num_tasks, num_tasks) and np.isfinite(R).all()
-    assert set(results["metrics"]) >= {"average_performance", "forgetting", "forward_transfer"}
+    assert set(results["metrics"]) >= {
+        "average_performance",
+        "forgetting",
+        "backward_transfer",
+        "forward_transfer",
+    }
     on_disk = json.loads((run_dir / "results.json").read_text())
     assert on_disk["R"] == results["R"] and on_disk["seed"] == 0
     for png in ("performance_matrix.png", "learning_curves.png"):

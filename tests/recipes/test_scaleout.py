@@ -1,0 +1,123 @@
+"""Scale-out paths of recipes/continual_soc.py on this machine: ``collector.backend=ray`` (TorchRL's
+``RayCollector``, a local Ray runtime) and a hydra multirun through hydra's submitit launcher with
+its local executor, the SLURM launcher's twin (``hydra/launcher=submitit_slurm`` differs from it
+only by the executor). Each test is skipped when its optional extra (``.[ray]``, ``.[slurm]``) is
+not installed."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+SCRIPT = RECIPES / "continual_soc.py"
+
+RESULT_KEYS = {"R", "R_raw", "metrics", "algo", "seed", "tasks", "frames", "config", "curves"}
+
+TINY = [
+    "env.tasks=[cartpole-balance,cartpole-swingup]",
+    "env.frames_per_task=100",
+    "env.max_episode_steps=25",
+    "collector.frames_per_batch=50",
+    "optim.updates_per_batch=2",
+    "optim.init_random_frames=50",
+    "optim.batch_size=32",
+    "model.hidden=32",
+    "eval.interval_frames=100",
+    "eval.episodes=1",
+    "checkpoint.interval_frames=200",
+    "exploration.annealing_frames=100",
+]
+
+
+def _compose(overrides: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
+        return compose("continual_soc", overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def recipe():
+    sys.path.insert(0, str(RECIPES))
+    try:
+        import continual_soc
+
+        yield continual_soc
+    finally:
+        sys.path.remove(str(RECIPES))
+
+
+def _mode_per_batch(run_dir: Path) -> list[float]:
+    lines = (run_dir / "csv" / "continual_soc" / "scalars" / "train" / "mode.csv").read_text()
+    return [float(line.split(",")[1]) for line in lines.split()]
+
+
+def test_ray_backend_two_workers(recipe, tmp_path):
+    ray = pytest.importorskip("ray")
+    run_dir = tmp_path / "run"
+    overrides = ["algo=soc", f"run_dir={run_dir}", *TINY, "logger.backend=csv"]
+    cfg = _compose([*overrides, "collector.backend=ray", "collector.num_workers=2"])
+    try:
+        results = recipe.train(cfg, run_dir)
+        # the collector's shutdown() shut down the Ray runtime it started
+        assert not ray.is_initialized()
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+    on_disk = json.loads((run_dir / "results.json").read_text())
+    assert RESULT_KEYS <= set(on_disk)
+    assert on_disk["frames"] == 200 and on_disk["algo"] == "soc"
+    R = np.asarray(on_disk["R"], dtype=float)
+    assert R.shape == (2, 2) and np.isfinite(R).all()
+    assert on_disk["R"] == results["R"]
+    # 4 batches of 25 frames from each worker: both workers' schedules switch task together
+    assert _mode_per_batch(run_dir) == [0.0, 0.0, 1.0, 1.0]
+
+
+def test_submitit_local_multirun_writes_one_run_dir_per_job(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    sweep = tmp_path / "sweep"
+    env = {
+        **os.environ,
+        "WANDB_MODE": "offline",
+        "WANDB_SILENT": "true",
+        "OMP_NUM_THREADS": "1",
+    }
+    # the recipe puts its own folder on the jobs' PYTHONPATH (they unpickle its modules)
+    env.pop("PYTHONPATH", None)
+    args = [
+        "-m",
+        "seed=0,1",
+        "hydra/launcher=submitit_local",
+        "hydra.launcher.timeout_min=10",
+        f"hydra.sweep.dir={sweep}",
+        "algo=sac",
+        *TINY,
+        "env.tasks=[cartpole-balance]",
+        "logger.backend=none",
+    ]
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=400,
+    )
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    for job, seed in ((0, 0), (1, 1)):
+        # run_dir defaults to hydra's output dir: one per job, not one per second
+        results = json.loads((sweep / str(job) / "results.json").read_text())
+        assert RESULT_KEYS <= set(results)
+        assert results["seed"] == seed and results["frames"] == 100
+        assert results["config"]["run_dir"] == str(sweep / str(job))
+        assert np.isfinite(np.asarray(results["R"], dtype=float)).all()
+    # the jobs ran through submitit (its folder holds each job's pickled result)
+    assert len(list((sweep / ".submitit").glob("*/*_result.pkl"))) == 2
