@@ -246,3 +246,45 @@ def test_balance_key_bad_type_and_non_tensordict_data_raise():
     rb = ReplayBuffer(storage=LazyTensorStorage(5), writer=ReservoirWriter(balance_key="task"))
     with pytest.raises(TypeError, match="TensorDict"):
         rb.extend(torch.arange(3))
+
+
+@pytest.mark.parametrize(
+    "data, error, match",
+    [
+        (
+            TensorDict({"item": torch.arange(3)}, [3]),
+            KeyError,
+            r"balance_key='task' is not in the written data \(keys: \['item'\]\)",
+        ),
+        (
+            TensorDict({"task": torch.tensor([0.5, 1.0, 2.0])}, [3]),
+            ValueError,
+            r"labels must be integers >= 0 \(task ids\), got dtype=torch.float32",
+        ),
+        (
+            TensorDict({"task": torch.tensor([0, -1, 1])}, [3]),
+            ValueError,
+            r"labels must be integers >= 0 \(task ids\), got -1",
+        ),
+    ],
+    ids=["absent-key", "float-labels", "negative-labels"],
+)
+def test_bad_balance_labels_are_refused_naming_balance_key(data, error, match):
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(5), writer=ReservoirWriter(seed=0, balance_key="task")
+    )
+    with pytest.raises(error, match=match):
+        rb.extend(data)
+    with pytest.raises(error, match=match):
+        rb.add(data[1])
+    assert len(rb) == 0 and rb.writer.num_seen == 0  # nothing was written or counted
+
+
+@pytest.mark.parametrize("balance_key", [None, "task"])
+def test_writer_without_storage_says_so(balance_key):
+    writer = ReservoirWriter(seed=0, balance_key=balance_key)
+    data = TensorDict({"task": torch.zeros(3, dtype=torch.long)}, [3])
+    with pytest.raises(RuntimeError, match="ReservoirWriter has no storage"):
+        writer.extend(data)
+    with pytest.raises(RuntimeError, match="ReservoirWriter has no storage"):
+        writer.add(data[0])

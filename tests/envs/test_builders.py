@@ -65,3 +65,38 @@ def test_dm_control_time_limit_truncates_episodes():
     td = env.rollout(20)
     assert td.shape == (5,) and td["next", "truncated"][-1].all()
     assert not td["next", "terminated"].any()
+
+
+BAD_ENV_ARGUMENTS = [
+    ({"frame_skip": 0}, r"frame_skip must be an int >= 1, got 0\."),
+    ({"frame_skip": -2}, r"frame_skip must be an int >= 1, got -2\."),
+    ({"frame_skip": 2.0}, r"frame_skip must be an int >= 1, got 2\.0\."),
+    ({"time_limit": -1.0}, r"time_limit must be None or a float > 0 .*got -1\.0\."),
+    ({"time_limit": 0}, r"time_limit must be None or a float > 0 .*got 0\."),
+    ({"time_limit": float("nan")}, r"time_limit must be None or a float > 0 .*got nan\."),
+    ({"time_limit": "10"}, r"time_limit must be None or a float > 0 .*got '10'\."),
+]
+
+
+@pytest.mark.parametrize("kwargs, match", BAD_ENV_ARGUMENTS)
+@pytest.mark.parametrize("build", ["make_hidden_mode_env", "HiddenModeDMControlEnv"])
+def test_bad_frame_skip_or_time_limit_is_refused_at_construction(build, kwargs, match):
+    from torchrl_options.envs import HiddenModeDMControlEnv
+
+    make = {
+        "make_hidden_mode_env": make_hidden_mode_env,
+        "HiddenModeDMControlEnv": HiddenModeDMControlEnv,
+    }
+    with pytest.raises(ValueError, match=match):
+        make[build](MODES[:1], **kwargs)
+
+
+@pytest.mark.parametrize("frame_skip", [0, -1])
+def test_make_dm_control_env_refuses_a_bad_frame_skip(frame_skip):
+    with pytest.raises(ValueError, match=rf"frame_skip must be an int >= 1, got {frame_skip}\."):
+        make_dm_control_env("cartpole", "balance", frame_skip=frame_skip)
+
+
+def test_infinite_time_limit_is_accepted():
+    env = make_hidden_mode_env(MODES[:1], time_limit=float("inf"), max_episode_steps=3, seed=0)
+    assert env.rollout(5).shape == (3,)

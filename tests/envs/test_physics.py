@@ -15,6 +15,16 @@ from torchrl_options.envs import ModelDefaults, PhysicsChange
         ({"friction_scale": -0.1}, "friction_scale"),
         ({"gravity": (0.0, -9.8)}, "gravity"),
         ({"actuator_gear_scale": float("inf")}, "actuator_gear_scale"),
+        ({"gravity": "abc"}, r"gravity must be 3 finite floats \(x, y, z\).*got 'abc'"),
+        ({"gravity": 9.81}, r"gravity must be 3 finite floats \(x, y, z\).*got 9\.81"),
+        ({"gravity": [0, 0, "down"]}, r"gravity must be 3 finite floats \(x, y, z\)"),
+        ({"body_mass_scale": "heavy"}, r"body_mass_scale must be a finite float > 0, got 'heavy'"),
+        ({"friction_scale": [1.0]}, r"friction_scale must be a finite float >= 0"),
+        (
+            {"actuator_gear_scale": "-1"},
+            r"actuator_gear_scale must be a finite float or a sequence",
+        ),
+        ({"actuator_gear_scale": [1.0, "x"]}, r"actuator_gear_scale must be a finite float or a"),
     ],
 )
 def test_invalid_physics_values_raise(kwargs, message):

@@ -129,3 +129,71 @@ def test_continual_metrics_summary():
     assert set(continual_metrics(R)) == {"average_performance", "forgetting", "backward_transfer"}
     single = continual_metrics([[0.4]])
     assert single["forgetting"] == 0.0 and np.isnan(single["backward_transfer"])
+
+
+SQUARE_METRICS = [forgetting, backward_transfer, continual_metrics]
+
+
+@pytest.mark.parametrize("metric", SQUARE_METRICS, ids=lambda f: f.__name__)
+@pytest.mark.parametrize(
+    "matrix, match",
+    [
+        (
+            [[0.8, 0.1], [0.5]],
+            r"R must be a square \[N, N\] matrix .*ragged rows of lengths \[2, 1\]",
+        ),
+        ([[0.8, "x"], [0.5, 0.9]], r"R must be a square \[N, N\] matrix .*could not convert"),
+        ([[np.inf, 0.1], [0.5, 0.9]], r"R must be finite .*got inf at \[\(0, 0\)\]"),
+        ([[0.8, -np.inf], [0.5, 0.9]], r"R must be finite .*got inf at \[\(0, 1\)\]"),
+        ([[np.nan, 0.1], [0.5, 0.9]], r"R must be finite on the diagonal .*NaN at \[\(0, 0\)\]"),
+        ([[0.8, 0.1], [np.nan, 0.9]], r"R must be finite on the diagonal .*NaN at \[\(1, 0\)\]"),
+    ],
+    ids=["ragged", "non-number", "inf-diagonal", "inf-unread", "nan-diagonal", "nan-last-row"],
+)
+def test_ragged_or_non_finite_R_is_refused(metric, matrix, match):
+    with pytest.raises(ValueError, match=match):
+        metric(matrix)
+
+
+def test_nan_placeholders_outside_the_read_entries_are_accepted():
+    # the upper triangle of R (tasks not evaluated yet) is what performance_matrix leaves NaN
+    assert forgetting(R) == pytest.approx(0.2) and backward_transfer(R) == pytest.approx(-0.3)
+
+
+def test_average_performance_refuses_ragged_and_infinite_R():
+    with pytest.raises(ValueError, match=r"R must be a non-empty \[stages, tasks\] .*ragged"):
+        average_performance([[0.1, 0.2], [0.3]])
+    with pytest.raises(ValueError, match=r"R must be finite .*inf at \[\(1, 1\)\]"):
+        average_performance([[0.1, 0.2], [0.3, np.inf]])
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (
+            lambda: area_under_curve([0.1, np.nan]),
+            r"values must be finite, got NaN/inf at \[\(1,\)\]",
+        ),
+        (lambda: area_under_curve([0.1, 0.2], steps=[0, np.inf]), "steps must be finite"),
+        (lambda: area_under_curve([[0.1, 0.2], [0.3]]), "values must be a 1-D curve .*ragged"),
+        (
+            lambda: forward_transfer([[0.1, np.inf]], [[0.0, 1.0]]),
+            r"curves\[0\] must be finite",
+        ),
+        (
+            lambda: forward_transfer([[0.1, 0.2]], [[0.0, np.nan]]),
+            r"reference_curves\[0\] must be finite",
+        ),
+        (lambda: normalize_returns([[np.inf]], 0.0, 1.0), "returns must be finite"),
+        (lambda: normalize_returns([[1.0]], 0.0, np.inf), "low and high must be finite"),
+    ],
+    ids=["auc-nan", "auc-steps-inf", "auc-ragged", "ft-curve", "ft-reference", "returns", "high"],
+)
+def test_curves_and_returns_must_be_finite(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_normalize_returns_keeps_the_nan_placeholders():
+    out = normalize_returns([[500.0, np.nan]], 0.0, 1000.0)
+    assert out[0, 0] == 0.5 and np.isnan(out[0, 1])

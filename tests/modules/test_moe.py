@@ -225,6 +225,23 @@ def test_bad_forward_inputs_name_the_parameter():
         MixtureOfExperts(5, 3, 8, k=2, gate_in_features=2)(torch.randn(4, 5))
 
 
+@pytest.mark.parametrize(
+    "gate_index",
+    [
+        torch.tensor([0.7, 1.0, 0.0, 1.0]),  # .long() would route 0.7 to gate 0
+        torch.tensor([0.0, 1.0, 0.0, 1.0], dtype=torch.float64),  # integral floats too
+        torch.tensor([[0.0], [1.0], [0.0], [1.0]]),  # [*B, 1]
+        torch.tensor([True, False, True, False]),
+    ],
+    ids=["fractional", "integral-float64", "column", "bool"],
+)
+def test_non_integer_gate_index_is_refused(gate_index):
+    moe = MixtureOfExperts(5, 3, 8, k=2, num_gates=2)
+    with pytest.raises(TypeError, match=r"gate_index .*must be an integer tensor.*dtype=torch\."):
+        moe(torch.randn(4, 5), gate_index)
+    moe(torch.randn(4, 5), gate_index.to(torch.int32).reshape(4))  # other integer dtypes: fine
+
+
 def test_gate_can_read_a_different_input_than_the_experts():
     moe = MixtureOfExperts(5, 3, 8, k=2, gate_in_features=2).eval()
     with torch.no_grad():

@@ -292,6 +292,8 @@ def test_epsilon_follows_the_option_selector_schedule_and_can_be_set():
         ({"alpha_init": 0.0}, "alpha_init"),
         ({"target_entropy": "max"}, "target_entropy"),
         ({"balancing_coef": -1.0}, "balancing_coef"),
+        ({"termination_reg": -0.01}, r"termination_reg must be a finite float >= 0, got -0\.01"),
+        ({"termination_reg": float("nan")}, "termination_reg must be a finite float >= 0"),
     ],
 )
 def test_bad_constructor_arguments_raise_naming_the_parameter(kwargs, match):
@@ -314,6 +316,40 @@ def test_set_keys_renames_inputs_and_unknown_keys_raise():
     assert torch.isfinite(loss(data)["loss_intra_qvalue"])
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss.set_keys(beta="termination")
+
+
+@pytest.mark.parametrize("gamma", [1.5, -0.1, float("nan"), "0.9"])
+def test_gamma_outside_the_unit_interval_is_refused(gamma):
+    loss = make_loss()
+    with pytest.raises(ValueError, match=r"gamma must be a float in \[0, 1\], got"):
+        loss.make_value_estimator(gamma=gamma)
+    loss.make_value_estimator(gamma=1.0)  # the bounds are accepted
+    assert loss.value_estimator.gamma == 1.0
+
+
+@pytest.mark.parametrize(
+    "drop",
+    [("next", "reward"), "option", "action", "observation", ("next", "observation"), "next"],
+)
+def test_a_batch_missing_a_key_raises_key_error_naming_it_and_the_in_keys(drop):
+    loss = make_loss()
+    data = make_batch()
+    del data[drop]
+    with pytest.raises(KeyError) as info:
+        loss(data)
+    message = str(info.value)
+    missing = [drop] if drop != "next" else [k for k in loss.in_keys if k[0] == "next"]
+    assert f"missing {missing}" in message and f"loss.in_keys={loss.in_keys}" in message
+
+
+def test_terminated_may_be_left_out_where_done_stands_in():
+    loss = make_loss()
+    data = make_batch()
+    del data["next", "terminated"]
+    assert torch.isfinite(loss(data)["loss_intra_qvalue"])
+    del data["next", "done"]
+    with pytest.raises(KeyError, match=r"missing \[\('next', 'done'\), \('next', 'terminated'\)\]"):
+        loss(data)
 
 
 def test_td0_is_the_only_value_estimator():

@@ -16,7 +16,12 @@ import pytest
 import torch
 
 from torchrl_options.checkpoint import load_checkpoint
-from torchrl_options.wandb_offline import find_offline_runs, read_offline_history
+from torchrl_options.wandb_offline import (
+    find_offline_runs,
+    offline_media_file,
+    read_offline_history,
+    read_offline_summary,
+)
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 SCRIPT = RECIPES / "continual_soc.py"
@@ -73,7 +78,37 @@ def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
     for png in ("performance_matrix.png", "learning_curves.png"):
         assert (run_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (wandb_run,) = find_offline_runs(run_dir / "wandb")
-    return read_offline_history(wandb_run)
+    history = read_offline_history(wandb_run)
+    check_offline_run_holds_what_sync_uploads(wandb_run, run_dir, history, results)
+    return history
+
+
+def check_offline_run_holds_what_sync_uploads(
+    wandb_run: Path, run_dir: Path, history: list[dict], results: dict
+) -> None:
+    """What ``wandb sync <run_dir>/wandb/offline-run-*`` would show: eval scalars per task in
+    the history, the plots as image media (the run directory's PNG files, byte for byte) and a
+    summary holding each key's last logged value, the final metrics among them."""
+    logged = {key for row in history for key in row}
+    assert {f"eval/{task}" for task in results["tasks"]} <= logged, sorted(logged)
+    plots = {"plots/performance_matrix": "performance_matrix.png"}
+    plots["plots/learning_curves"] = "learning_curves.png"
+    if (run_dir / "expert_usage.png").exists():
+        plots["plots/expert_usage"] = "expert_usage.png"
+    for key, png in plots.items():
+        (image,) = [row[key] for row in history if key in row]
+        assert image["_type"] == "image-file" and image["format"] == "png", image
+        assert offline_media_file(wandb_run, image).read_bytes() == (run_dir / png).read_bytes()
+    summary = read_offline_summary(wandb_run)
+    last = {}
+    for row in history:
+        last.update(row)
+    for key, value in last.items():
+        if not key.startswith("_"):
+            assert summary[key] == value, (key, summary.get(key), value)
+    for name, value in results["metrics"].items():
+        if value is not None:
+            assert summary[f"final/{name}"] == pytest.approx(value), name
 
 
 @pytest.mark.parametrize(

@@ -143,7 +143,8 @@ class ReservoirWriter(Writer):
             (stored / seen). Tasks of unequal length end up with equal shares, and the items
             kept of each task are a uniform sample of that task's stream. Needs TensorDict
             data; runs a Python loop over the items of each ``extend`` once memory is full.
-            Defaults to ``None`` (plain Algorithm R).
+            Labels must be integer (or bool) ids >= 0: a missing key raises ``KeyError``,
+            float or negative labels ``ValueError``. Defaults to ``None`` (plain Algorithm R).
 
     Attributes:
         num_seen (int): number of items offered to the reservoir so far (``n`` in
@@ -264,12 +265,33 @@ class ReservoirWriter(Writer):
                 f"ReservoirWriter(balance_key={self.balance_key!r}) needs TensorDict data, "
                 f"got {type(data).__name__}."
             )
-        labels = data.get(self.balance_key)
+        labels = data.get(self.balance_key, None)
+        if labels is None:
+            raise KeyError(
+                f"balance_key={self.balance_key!r} is not in the written data "
+                f"(keys: {list(data.keys(True, True))})."
+            )
+        if labels.dtype.is_floating_point or labels.dtype.is_complex:
+            raise ValueError(
+                f"balance_key={self.balance_key!r} labels must be integers >= 0 (task ids), "
+                f"got dtype={labels.dtype}."
+            )
+        if labels.numel() and int(labels.min()) < 0:
+            raise ValueError(
+                f"balance_key={self.balance_key!r} labels must be integers >= 0 (task ids), "
+                f"got {int(labels.min())}."
+            )
         labels = labels.reshape(-1) if not batched else labels.reshape(labels.shape[0], -1)
         # one label per stored item (a trajectory stored in one slot carries its first step's)
         return labels.reshape(-1)[:1].tolist() if not batched else labels[:, 0].tolist()
 
     def _slots(self, data: Any, batch_size: int, batched: bool) -> torch.Tensor:
+        if self._storage is None:
+            raise RuntimeError(
+                f"{type(self).__name__} has no storage: use it in a replay buffer "
+                "(ReplayBuffer(storage=..., writer=ReservoirWriter(...))) or call "
+                "writer.register_storage(storage) before add/extend."
+            )
         capacity = self._capacity(data, batched=batched)
         if self._balance is None:
             return self._draw_slots(batch_size, capacity)

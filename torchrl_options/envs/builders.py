@@ -26,9 +26,14 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-from torchrl_options.envs.hidden_mode import MODE_ONE_HOT_KEY, HiddenModeDMControlEnv
+from torchrl_options.envs.hidden_mode import (
+    MODE_ONE_HOT_KEY,
+    HiddenModeDMControlEnv,
+    check_time_limit,
+)
 from torchrl_options.envs.modes import Mode, available_tasks
 from torchrl_options.envs.schedule import ContinualSchedule
+from torchrl_options.modules._specs import check_positive_int
 
 logger = logging.getLogger(__name__)
 
@@ -100,7 +105,7 @@ def make_hidden_mode_env(
             in frames *of the returned env* (all workers together): with ``num_workers=n``
             each worker gets ``frames / n`` per stage (must divide exactly).
         max_episode_steps (int, optional): truncation by ``StepCounter`` (agent steps).
-        frame_skip (int): action repeat inside the env. Defaults to 1.
+        frame_skip (int): action repeat inside the env, >= 1. Defaults to 1.
         num_workers (int): > 1 gives a ``ParallelEnv`` (``SerialEnv`` with ``serial=True``)
             of independent, distinctly seeded workers. Defaults to 1.
         seed (int, optional): ``env.set_seed(seed)`` (workers get seed, seed', ...).
@@ -122,6 +127,9 @@ def make_hidden_mode_env(
         >>> td["observation"].dtype, td["mode"][0].item(), td["next", "mode"][-1].item()
         (torch.float32, 0, 1)
     """
+    # checked here, not only in each worker: a ParallelEnv would fail at its first step
+    check_positive_int("frame_skip", frame_skip)
+    check_time_limit(time_limit)
     if schedule is not None and not isinstance(schedule, ContinualSchedule):
         schedule = ContinualSchedule(schedule)
     if schedule is not None and num_workers > 1:
@@ -171,6 +179,7 @@ def make_dm_control_env(
         >>> env.rollout(10)["observation"].shape
         torch.Size([5, 5])
     """
+    check_positive_int("frame_skip", frame_skip)
     tasks = available_tasks()
     if domain not in tasks:
         raise ValueError(f"Unknown dm_control domain {domain!r}. Accepted: {sorted(tasks)}.")

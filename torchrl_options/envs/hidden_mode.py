@@ -30,6 +30,7 @@ from torchrl_options.envs.mode_chain import ModeChain
 from torchrl_options.envs.modes import Mode, parse_modes
 from torchrl_options.envs.physics import ModelDefaults
 from torchrl_options.envs.schedule import ContinualSchedule
+from torchrl_options.modules._specs import check_positive_int
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +38,24 @@ __all__ = ["HiddenModeDMControlEnv", "MODE_ONE_HOT_KEY"]
 
 #: Key of the one-hot mode written when ``observable_mode=True`` (the oracle baseline).
 MODE_ONE_HOT_KEY = "mode_one_hot"
+
+
+def check_time_limit(time_limit: Any) -> float | None:
+    """Returns ``time_limit`` (``None`` or a float > 0, ``inf`` allowed), else raises naming it:
+    dm_control ends an episode once its time reaches the limit, so a limit <= 0 would end
+    every episode after one step."""
+    if time_limit is None:
+        return None
+    if isinstance(time_limit, bool) or not isinstance(time_limit, int | float | np.number):
+        valid = False
+    else:
+        valid = float(time_limit) > 0  # NaN fails too
+    if not valid:
+        raise ValueError(
+            "time_limit must be None or a float > 0 (seconds of simulated time; inf for no "
+            f"limit), got {time_limit!r}."
+        )
+    return float(time_limit)
 
 
 def _spec_signature(env: Any) -> tuple[Any, Any]:
@@ -77,9 +96,11 @@ class HiddenModeDMControlEnv(DMControlWrapper):
         observable_mode (bool): write the one-hot mode (oracle). Defaults to ``False``.
         mode_key (str or None): key of the mode id. Defaults to ``"mode"``. ``None`` writes
             no mode at all (fully hidden, the cheapest per step; ``current_mode`` still says it).
-        time_limit (float, optional): dm_control episode time limit in seconds.
+        time_limit (float, optional): dm_control episode time limit in seconds, > 0 (``inf``:
+            none). Defaults to each task's own limit.
         seed (int, optional): seed of the chain and of every dm_control task.
-        from_pixels, pixels_only, frame_skip, device: as in :class:`~torchrl.envs.DMControlEnv`.
+        from_pixels, pixels_only, frame_skip, device: as in :class:`~torchrl.envs.DMControlEnv`
+            (``frame_skip`` an int >= 1).
 
     Examples:
         >>> env = HiddenModeDMControlEnv(
@@ -107,6 +128,8 @@ class HiddenModeDMControlEnv(DMControlWrapper):
         seed: int | None = None,
         **kwargs: Any,
     ) -> None:
+        check_time_limit(time_limit)
+        check_positive_int("frame_skip", kwargs.get("frame_skip", 1))
         super().__init__(
             modes=modes,
             transition_matrix=transition_matrix,

@@ -18,6 +18,23 @@ import numpy as np
 __all__ = ["ModelDefaults", "PhysicsChange"]
 
 
+def _float(name: str, value: Any, expected: str) -> float:
+    """``float(value)``, or a ``ValueError`` naming ``name`` and the ``expected`` form."""
+    if isinstance(value, str | bytes | bool):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.") from None
+
+
+def _floats(name: str, value: Any, expected: str) -> tuple[float, ...]:
+    """A tuple of floats from a sequence of numbers (not a string), else a ``ValueError``."""
+    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.")
+    return tuple(_float(name, v, expected) for v in value)
+
+
 @dataclass(frozen=True)
 class PhysicsChange:
     """Changes of the MuJoCo model that define a physics mode.
@@ -52,12 +69,18 @@ class PhysicsChange:
 
     def __post_init__(self) -> None:
         if self.gravity is not None:
-            gravity = tuple(float(g) for g in self.gravity)
+            expected = "3 finite floats (x, y, z), e.g. [0, 0, -9.81]"
+            gravity = _floats("gravity", self.gravity, expected)
             if len(gravity) != 3 or not all(math.isfinite(g) for g in gravity):
-                raise ValueError(f"gravity must be 3 finite floats, got {self.gravity!r}.")
+                raise ValueError(f"gravity must be {expected}, got {self.gravity!r}.")
             object.__setattr__(self, "gravity", gravity)
+        gear_form = "a finite float or a sequence of finite floats (one per actuator)"
+        if isinstance(self.actuator_gear_scale, str | bytes):
+            raise ValueError(
+                f"actuator_gear_scale must be {gear_form}, got {self.actuator_gear_scale!r}."
+            )
         if isinstance(self.actuator_gear_scale, Sequence):
-            gear = tuple(float(g) for g in self.actuator_gear_scale)
+            gear = _floats("actuator_gear_scale", self.actuator_gear_scale, gear_form)
             object.__setattr__(self, "actuator_gear_scale", gear)
         for name, low, strict in (
             ("body_mass_scale", 0.0, True),
@@ -67,16 +90,20 @@ class PhysicsChange:
             value = getattr(self, name)
             if value is None:
                 continue
-            value = float(value)
+            bound = "> 0" if strict else ">= 0"
+            value = _float(name, value, f"a finite float {bound}")
             if not math.isfinite(value) or value < low or (strict and value == low):
-                bound = "> 0" if strict else ">= 0"
                 raise ValueError(f"{name} must be a finite float {bound}, got {value!r}.")
             object.__setattr__(self, name, value)
         gear = self.actuator_gear_scale
         if gear is not None:
-            values = gear if isinstance(gear, tuple) else (float(gear),)
+            values = (
+                gear
+                if isinstance(gear, tuple)
+                else (_float("actuator_gear_scale", gear, gear_form),)
+            )
             if not all(math.isfinite(g) for g in values):
-                raise ValueError(f"actuator_gear_scale must be finite, got {gear!r}.")
+                raise ValueError(f"actuator_gear_scale must be {gear_form}, got {gear!r}.")
             if not isinstance(gear, tuple):
                 object.__setattr__(self, "actuator_gear_scale", float(gear))
 

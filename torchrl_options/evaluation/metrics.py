@@ -14,6 +14,7 @@ range ``[0, T k]``, :func:`dm_control_return_range`).
 from __future__ import annotations
 
 import logging
+import reprlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -34,16 +35,53 @@ __all__ = [
 ]
 
 
-def _as_array(values: Any, name: str) -> np.ndarray:
+_R_FORM = "a square [N, N] matrix of numbers (R[i, j]: return on task j after training on task i)"
+
+
+def _as_array(values: Any, name: str, form: str = "an array of numbers") -> np.ndarray:
+    """``values`` as a float64 array; ragged rows or non-numbers raise naming ``name``."""
     if hasattr(values, "detach"):  # torch tensors
         values = values.detach().cpu().numpy()
-    return np.asarray(values, dtype=np.float64)
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        if "inhomogeneous" in str(err):
+            try:
+                got = f"ragged rows of lengths {[len(row) for row in values]}"
+            except TypeError:
+                got = f"a ragged nesting {reprlib.repr(values)}"
+        else:
+            got = f"{reprlib.repr(values)} ({err})"
+        raise ValueError(f"{name} must be {form}, got {got}.") from None
+
+
+def _positions(mask: np.ndarray) -> list[tuple[int, ...]]:
+    return [tuple(int(i) for i in index) for index in np.argwhere(mask)[:5]]
+
+
+def _check_no_inf(values: np.ndarray, name: str) -> None:
+    """NaN may mark an entry not evaluated (:func:`performance_matrix`); inf never does."""
+    if np.isinf(values).any():
+        raise ValueError(
+            f"{name} must be finite (NaN only marks a task not evaluated), got inf at "
+            f"{_positions(np.isinf(values))}."
+        )
 
 
 def _square(matrix: Any) -> np.ndarray:
-    R = _as_array(matrix, "R")
+    """A square R whose diagonal and last row (what forgetting and BWT read) are finite; NaN
+    elsewhere (tasks not evaluated at that stage) is allowed."""
+    R = _as_array(matrix, "R", _R_FORM)
     if R.ndim != 2 or R.shape[0] != R.shape[1] or R.shape[0] == 0:
-        raise ValueError(f"R must be a non-empty square [tasks, tasks] matrix, got {R.shape}.")
+        raise ValueError(f"R must be {_R_FORM}, got shape {R.shape}.")
+    _check_no_inf(R, "R")
+    read = np.eye(R.shape[0], dtype=bool)
+    read[-1] = True
+    if np.isnan(R[read]).any():
+        raise ValueError(
+            "R must be finite on the diagonal and the last row (the entries forgetting and "
+            f"backward transfer read), got NaN at {_positions(np.isnan(R) & read)}."
+        )
     return R
 
 
@@ -69,7 +107,10 @@ def normalize_returns(returns: Any, low: Any, high: Any) -> np.ndarray:
         [[0.25, 0.5]]
     """
     values = _as_array(returns, "returns")
+    _check_no_inf(values, "returns")
     low, high = _as_array(low, "low"), _as_array(high, "high")
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ValueError(f"low and high must be finite, got low={low}, high={high}.")
     if np.any(high <= low):
         raise ValueError(f"high must be > low for every task, got low={low}, high={high}.")
     return (values - low) / (high - low)
@@ -107,9 +148,11 @@ def average_performance(R: Any) -> float:
         >>> average_performance([[1.0, 0.0], [0.5, 0.9]])
         0.7
     """
-    R = _as_array(R, "R")
+    form = "a non-empty [stages, tasks] matrix of numbers"
+    R = _as_array(R, "R", form)
     if R.ndim != 2 or R.size == 0:
-        raise ValueError(f"R must be a non-empty [stages, tasks] matrix, got shape {R.shape}.")
+        raise ValueError(f"R must be {form}, got shape {R.shape}.")
+    _check_no_inf(R, "R")
     final = R[-1]
     if np.isnan(final).any():
         raise ValueError("The final row of R must be evaluated on every task (found NaN).")
@@ -128,7 +171,8 @@ def forgetting(R: Any, *, per_task: bool = False) -> float | np.ndarray:
 
     Args:
         R: square ``[N, N]`` matrix, ``R[i, j]`` the return on task ``j`` after training on
-            task ``i`` (only the diagonal and the last row are read).
+            task ``i`` (only the diagonal and the last row are read: they must be finite;
+            NaN elsewhere, a task not evaluated at that stage, is ignored).
 
     Keyword Args:
         per_task (bool): return the ``N`` values ``F_i`` (the last one 0) instead of their
@@ -167,7 +211,8 @@ def backward_transfer(R: Any, *, per_task: bool = False) -> float | np.ndarray:
 
     Args:
         R: square ``[N, N]`` matrix, ``R[i, j]`` the return on task ``j`` after training on
-            task ``i`` (only the diagonal and the last row are read).
+            task ``i`` (only the diagonal and the last row are read: they must be finite;
+            NaN elsewhere, a task not evaluated at that stage, is ignored).
 
     Keyword Args:
         per_task (bool): return the ``N-1`` values ``R[N-1, i] - R[i, i]`` instead of their
@@ -203,16 +248,30 @@ def area_under_curve(values: Any, steps: Any = None) -> float:
         >>> area_under_curve([0.0, 1.0, 1.0], steps=[0, 1, 3])
         0.8333333333333334
     """
-    y = _as_array(values, "values").reshape(-1)
+    return _area(values, steps, "values", "steps")
+
+
+def _area(values: Any, steps: Any, name: str, steps_name: str) -> float:
+    y = _as_array(values, name, "a 1-D curve of numbers").reshape(-1)
     if y.size == 0:
-        raise ValueError("values must not be empty.")
+        raise ValueError(f"{name} must not be empty.")
+    if not np.isfinite(y).all():
+        raise ValueError(f"{name} must be finite, got NaN/inf at {_positions(~np.isfinite(y))}.")
     if y.size == 1:
         return float(y[0])
-    x = np.arange(y.size, dtype=np.float64) if steps is None else _as_array(steps, "steps")
+    x = (
+        np.arange(y.size, dtype=np.float64)
+        if steps is None
+        else _as_array(steps, steps_name, "a 1-D array of numbers")
+    )
     if x.shape != y.shape:
-        raise ValueError(f"steps must have the shape of values, got {x.shape} and {y.shape}.")
+        raise ValueError(
+            f"{steps_name} must have the shape of {name}, got {x.shape} and {y.shape}."
+        )
+    if not np.isfinite(x).all():
+        raise ValueError(f"{steps_name} must be finite, got {x.tolist()}.")
     if np.any(np.diff(x) <= 0):
-        raise ValueError("steps must be strictly increasing.")
+        raise ValueError(f"{steps_name} must be strictly increasing.")
     area = float(np.sum((y[1:] + y[:-1]) * np.diff(x)) / 2.0)
     return area / float(x[-1] - x[0])
 
@@ -256,7 +315,9 @@ def forward_transfer(
     values = np.empty(len(curves))
     for i, (curve, reference) in enumerate(zip(curves, reference_curves)):
         x = None if steps is None else steps[i]
-        auc, auc_ref = area_under_curve(curve, x), area_under_curve(reference, x)
+        step_name = f"steps[{i}]"
+        auc = _area(curve, x, f"curves[{i}]", step_name)
+        auc_ref = _area(reference, x, f"reference_curves[{i}]", step_name)
         room = 1.0 - auc_ref
         if room <= eps:
             logger.warning(
@@ -293,6 +354,7 @@ def continual_metrics(
         >>> round(out["backward_transfer"], 3)
         -0.5
     """
+    R = _square(R)  # one check, one message, for the three metrics
     out = {
         "average_performance": average_performance(R),
         "forgetting": float(forgetting(R)),

@@ -193,6 +193,13 @@ class MixtureOfExperts(nn.Module):
                 raise ValueError(f"gate_index is required when num_gates={self.num_gates} > 1.")
             gate_index = torch.zeros(batch_shape, dtype=torch.long, device=x.device)
         else:
+            dtype = gate_index.dtype
+            if dtype.is_floating_point or dtype.is_complex or dtype == torch.bool:
+                # .long() would truncate 0.7 to gate 0 without a word: option ids are integers.
+                raise TypeError(
+                    "gate_index (option) must be an integer tensor (int64 ids in "
+                    f"[0, num_gates - 1] = [0, {self.num_gates - 1}]), got dtype={dtype}."
+                )
             if gate_index.shape != batch_shape and gate_index.shape == (*batch_shape, 1):
                 gate_index = gate_index.squeeze(-1)  # accept [*B, 1] option tensors too
             if gate_index.dtype != torch.int64:
@@ -225,7 +232,10 @@ class MixtureOfExperts(nn.Module):
 
         Args:
             x: expert input.
-            gate_index: ``[*B]`` int64 gate (option) of each sample; optional when ``num_gates == 1``.
+            gate_index: ``[*B]`` (or ``[*B, 1]``) integer gate (option) of each sample, in
+                ``[0, num_gates - 1]``; optional when ``num_gates == 1``. Other integer dtypes
+                are cast to int64; floating, complex and bool tensors raise ``TypeError`` (a
+                cast would truncate 0.7 to gate 0 silently).
             gate_input: gate input, when it differs from ``x``.
         """
         gate_index, gate_input = self._check_inputs(x, gate_index, gate_input)

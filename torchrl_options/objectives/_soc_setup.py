@@ -29,6 +29,7 @@ from torchrl_options.modules._specs import check_positive_int
 
 __all__ = [
     "check_arguments",
+    "check_gamma",
     "parse_epsilon",
     "init_first_member",
     "bind_first_member",
@@ -43,6 +44,7 @@ __all__ = [
     "OUT_KEYS",
     "loss_in_keys",
     "value_estimator_keys",
+    "missing_in_keys",
 ]
 
 _LOSSES = ("loss_intra_qvalue", "loss_inter_qvalue", "loss_actor", "loss_termination", "loss_alpha")
@@ -77,8 +79,29 @@ def check_arguments(
         raise ValueError(f"alpha_init must be a float > 0, got {alpha_init!r}.")
     if not isinstance(balancing_coef, Number) or balancing_coef < 0:
         raise ValueError(f"balancing_coef must be a float >= 0, got {balancing_coef!r}.")
-    if not isinstance(termination_reg, Number):
-        raise ValueError(f"termination_reg must be a float, got {termination_reg!r}.")
+    # xi of eq. 17 is a margin added to the advantage so that options last (DESIGN.md §4):
+    # a negative margin would reward terminating, a NaN would poison every termination gradient.
+    if (
+        not isinstance(termination_reg, Number)
+        or isinstance(termination_reg, bool)
+        or not termination_reg >= 0
+        or termination_reg == float("inf")
+    ):
+        raise ValueError(f"termination_reg must be a finite float >= 0, got {termination_reg!r}.")
+
+
+def check_gamma(gamma) -> float:
+    """Returns ``gamma`` as a float if it is a number (or one-element tensor) in [0, 1], else
+    raises naming it."""
+    if isinstance(gamma, Tensor) and gamma.numel() == 1:
+        value = float(gamma)
+    elif isinstance(gamma, Number) and not isinstance(gamma, bool):
+        value = float(gamma)
+    else:
+        raise ValueError(f"gamma must be a float in [0, 1], got {gamma!r}.")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"gamma must be a float in [0, 1], got {gamma!r}.")
+    return value
 
 
 def parse_epsilon(value) -> tuple[float | None, object | None]:
@@ -314,6 +337,16 @@ def loss_in_keys(
         *[("next", key) for key in next_in],
     ]
     return list(dict.fromkeys(in_keys))
+
+
+def missing_in_keys(tensordict: TensorDictBase, in_keys, tensor_keys) -> list[NestedKey]:
+    """The ``in_keys`` that ``tensordict`` lacks (one pass over them). ``("next", terminated)``
+    is optional where ``("next", done)`` is there: the loss falls back to ``done``."""
+    missing = [key for key in in_keys if tensordict.get(key, None) is None]
+    optional = ("next", tensor_keys.terminated)
+    if optional in missing and ("next", tensor_keys.done) not in missing:
+        missing.remove(optional)
+    return missing
 
 
 def value_estimator_keys(tensor_keys) -> dict[str, NestedKey]:

@@ -32,8 +32,10 @@ from torchrl_options.objectives._soc_setup import (
     OUT_KEYS,
     bind_first_members,
     check_arguments,
+    check_gamma,
     find_shared_tensors,
     loss_in_keys,
+    missing_in_keys,
     parse_epsilon,
     register_shared_state_dict_hooks,
     resolve_target_entropy,
@@ -363,7 +365,9 @@ class SoftOptionCriticLoss(LossModule):
     def make_value_estimator(
         self, value_type: ValueEstimators | None = None, **hyperparams
     ) -> SoftOptionCriticLoss:
-        """TD(0) estimator (``gamma``, default 0.99); eq. 15's bootstrap value is passed to it directly."""
+        """TD(0) estimator (``gamma`` in [0, 1], default 0.99); eq. 15's bootstrap value is passed to it directly."""
+        if "gamma" in hyperparams:
+            check_gamma(hyperparams["gamma"])
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
         if value_type is None:
             return self
@@ -415,6 +419,26 @@ class SoftOptionCriticLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The losses and diagnostics of ``OUT_KEYS`` for a batch holding ``loss.in_keys``
+        (``("next", "terminated")`` may be left out: ``("next", "done")`` stands in).
+
+        Raises:
+            KeyError: naming the missing keys and ``loss.in_keys`` when the batch lacks some.
+        """
+        try:
+            return self._loss(tensordict)
+        except (KeyError, AttributeError, TypeError, RuntimeError) as err:
+            # Checked only on failure: the happy path pays nothing. A missing key surfaces
+            # as whatever the first reader of None raises ('NoneType' has no attribute ...).
+            missing = missing_in_keys(tensordict, self.in_keys, self.tensor_keys)
+            if missing:
+                raise KeyError(
+                    f"{type(self).__name__}: the batch is missing {missing}; the loss reads "
+                    f"loss.in_keys={self.in_keys} (rename them with loss.set_keys(...))."
+                ) from err
+            raise
+
+    def _loss(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         option = self._option(tensordict)
         batch = option.shape
