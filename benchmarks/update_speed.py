@@ -1,12 +1,15 @@
-"""Updates/s of SoftOptionCriticLoss (dense heads; MoE actor trunk) against TorchRL's SACLoss.
+"""Updates/s of SoftOptionCriticLoss (dense heads; MoE actor trunk; modular) and MER against
+TorchRL's SACLoss, eager and compiled.
 
 One process, one thread, same widths (256 x 2), batch (256) and optimizer (Adam over
-``loss.parameters()``, zero_grad + backward + step + SoftUpdate all timed). Rounds are
-interleaved (SAC, SOC, SOC+MoE, SAC, ...) so that machine drift hits every variant alike;
-the median round is reported, and the median of the per-round ratios (DESIGN.md §6).
+``loss.parameters()``, zero_grad + backward + step + SoftUpdate all timed, through
+``UpdateStep``; MER variants: one meta-update with s=1, k=2). Rounds are interleaved so that
+machine drift hits every variant alike; the median round is reported, and the median of the
+per-round ratios (DESIGN.md §6). With ``--compile`` every variant also runs compiled
+(``torch.compile`` of the whole step; for MER, of the loss), compile time reported apart.
 
-    python benchmarks/update_speed.py            # full: 5 rounds x 100 updates
-    python benchmarks/update_speed.py --quick    # 3 rounds x 20 updates
+    python benchmarks/update_speed.py                    # eager: 5 rounds x 100 updates
+    python benchmarks/update_speed.py --quick --compile  # 3 rounds x 20, eager and compiled
 """
 
 from __future__ import annotations
@@ -20,17 +23,18 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded
+from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from torchrl_options.modules import make_modular_option_heads
 from torchrl_options.modules.heads import (
     make_intra_option_critic,
     make_option_value_critic,
     make_termination_head,
 )
 from torchrl_options.modules.option_actor import make_intra_option_actor
-from torchrl_options.objectives import SoftOptionCriticLoss
+from torchrl_options.objectives import MetaExperienceReplay, SoftOptionCriticLoss, UpdateStep
 
 warnings.filterwarnings("ignore", message="No target network updater")
 
@@ -110,19 +114,58 @@ def make_batch(batch: int, n_obs: int, n_act: int, n_opt: int) -> TensorDict:
     )
 
 
+def make_modular(n_obs: int, n_act: int, n_opt: int, width: int) -> SoftOptionCriticLoss:
+    spec = Bounded(-1.0, 1.0, (n_act,))
+    heads = make_modular_option_heads(
+        n_obs, spec, n_opt, num_cells=width, num_experts=16, k=2, expert_hidden=64
+    )
+    return SoftOptionCriticLoss(
+        heads.actor,
+        make_intra_option_critic(n_obs, spec, n_opt, num_cells=width),
+        heads.option_value_critic,
+        heads.termination,
+        num_options=n_opt,
+        epsilon=0.1,
+    )
+
+
 class Runner:
-    def __init__(self, loss, batch: TensorDict) -> None:
+    """One update (forward, backward, Adam, SoftUpdate) per step, eager or compiled; with
+    ``mer`` the step is a MER meta-update (s=1, k=2, SGD inner steps) plus the SoftUpdate."""
+
+    def __init__(self, loss, batch: TensorDict, compile: bool, mer: bool = False) -> None:
         self.loss, self.batch = loss, batch
-        self.optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
-        self.updater = SoftUpdate(loss, tau=0.005)
+        updater = SoftUpdate(loss, tau=0.005)
+        if mer:
+            memory = TensorDictReplayBuffer(
+                storage=LazyTensorStorage(4 * batch.shape[0]), sampler=RandomSampler()
+            )
+            memory.extend(batch.clone())
+            self.mer = MetaExperienceReplay(
+                loss, memory, inner_lr=1e-3, across_batch_meta_lr=0.3, max_grad_norm=10.0,
+                extend_buffer=False, compile=compile,
+                meta_optimizer=None,
+            )  # fmt: skip
+
+            def step(td):
+                out = self.mer.update(td)
+                updater.step()
+                return out
+
+            self.step_fn = step
+        else:
+            optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
+            self.step_fn = UpdateStep(loss, optim, updater, max_grad_norm=10.0, compile=compile)
+        self.compile_seconds = 0.0
+
+    def warmup(self, calls: int) -> None:
+        start = time.perf_counter()
+        for _ in range(calls):
+            self.step_fn(self.batch.clone(False))
+        self.compile_seconds = time.perf_counter() - start
 
     def step(self) -> None:
-        out = self.loss(self.batch.clone(False))
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        self.optim.zero_grad(set_to_none=True)
-        total.backward()
-        self.optim.step()
-        self.updater.step()
+        self.step_fn(self.batch.clone(False))
 
     def rate(self, updates: int) -> float:
         start = time.perf_counter()
@@ -144,6 +187,10 @@ def main() -> None:
     parser.add_argument("--options", type=int, default=4)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--compile", action="store_true", help="also run each variant compiled (UpdateStep / MER)"
+    )
+    parser.add_argument("--only", default="", help="comma-separated variants, e.g. SAC,SOC+MoE")
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.updates = 3, 20
@@ -151,13 +198,26 @@ def main() -> None:
     torch.manual_seed(0)
     device = torch.device(args.device)
     n_obs, n_act, n_opt, w, d = args.obs, args.act, args.options, args.width, args.depth
-    runners = {
-        "SAC": Runner(make_sac(n_obs, n_act, w, d).to(device), make_batch(args.batch, n_obs, n_act, 1).to(device)),
-        "SOC": Runner(make_soc(n_obs, n_act, n_opt, w, d, moe=False).to(device), make_batch(args.batch, n_obs, n_act, n_opt).to(device)),
-        "SOC+MoE": Runner(make_soc(n_obs, n_act, n_opt, w, d, moe=True).to(device), make_batch(args.batch, n_obs, n_act, n_opt).to(device)),
-    }  # fmt: skip
-    for runner in runners.values():  # warm-up (allocator, vmap caches)
-        runner.rate(max(3, args.updates // 10))
+    batch1 = make_batch(args.batch, n_obs, n_act, 1).to(device)
+    batch_n = make_batch(args.batch, n_obs, n_act, n_opt).to(device)
+    builders = {
+        "SAC": (lambda: make_sac(n_obs, n_act, w, d), batch1, False),
+        "SAC+MER": (lambda: make_sac(n_obs, n_act, w, d), batch1, True),
+        "SOC": (lambda: make_soc(n_obs, n_act, n_opt, w, d, moe=False), batch_n, False),
+        "SOC+MoE": (lambda: make_soc(n_obs, n_act, n_opt, w, d, moe=True), batch_n, False),
+        "SOC+MoE+MER": (lambda: make_soc(n_obs, n_act, n_opt, w, d, moe=True), batch_n, True),
+        "modular": (lambda: make_modular(n_obs, n_act, n_opt, w), batch_n, False),
+    }
+    names = [n for n in builders if not args.only or n in args.only.split(",")]
+    runners = {}
+    for name in names:
+        make, batch, mer = builders[name]
+        for compiled in (False, True) if args.compile else (False,):
+            torch.manual_seed(0)
+            label = f"{name}{' compiled' if compiled else ''}"
+            runners[label] = Runner(make().to(device), batch, compiled, mer)
+    for runner in runners.values():  # warm-up (allocator, vmap caches; compilation)
+        runner.warmup(max(3, args.updates // 10))
     rates = {name: [] for name in runners}
     for _ in range(args.rounds):
         for name, runner in runners.items():
@@ -169,16 +229,29 @@ def main() -> None:
     )
     median = {name: statistics.median(r) for name, r in rates.items()}
     for name, value in median.items():
-        print(
-            f"{name:8s} {value:8.1f} updates/s   (rounds: {', '.join(f'{r:.1f}' for r in rates[name])})"
+        compile_note = (
+            f", warm-up incl. compile {runners[name].compile_seconds:.0f} s"
+            if name.endswith("compiled")
+            else ""
         )
+        print(
+            f"{name:22s} {value:8.1f} updates/s   (rounds: {', '.join(f'{r:.1f}' for r in rates[name])}{compile_note})"
+        )
+
     # Ratios per round (variants measured back to back), then the median: robust to load drift.
-    for name, goal in (("SOC", 0.6), ("SOC+MoE", 0.4)):
-        ratios = [a / b for a, b in zip(rates[name], rates["SAC"])]
-        print(
-            f"ratio {name} / SAC = {statistics.median(ratios):.2f} "
-            f"(per round: {', '.join(f'{r:.2f}' for r in ratios)}; goal >= {goal})"
-        )
+    def ratio(a: str, b: str) -> str:
+        ratios = [x / y for x, y in zip(rates[a], rates[b])]
+        per_round = ", ".join(f"{r:.2f}" for r in ratios)
+        return f"{statistics.median(ratios):.2f} (per round: {per_round})"
+
+    base = "SAC compiled" if "SAC compiled" in rates else "SAC"
+    for name in rates:
+        if name.endswith("compiled") and name[: -len(" compiled")] in rates:
+            print(f"ratio {name} / eager = {ratio(name, name[: -len(' compiled')])}")
+    if base in rates:
+        for name in rates:
+            if name != base and name.endswith("compiled") == base.endswith("compiled"):
+                print(f"ratio {name} / {base} = {ratio(name, base)}")
 
 
 if __name__ == "__main__":

@@ -140,8 +140,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     eval_env = make_env(cfg, seed=int(cfg.seed) + 10_000)
     agent = make_agent(cfg, eval_env)
     buffer = make_replay_buffer(cfg)
-    updater = make_updater(cfg, agent.loss, buffer)
     target_updater = make_target_updater(cfg, agent.loss)
+    updater = make_updater(cfg, agent.loss, buffer, target_updater)
     resume_info = {}
     if checkpoint is not None:
         agent.loss.load_state_dict(checkpoint["loss"])
@@ -209,8 +209,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     batch = flat[index]
                 else:
                     batch = buffer.sample()
-                logs.append(updater.update(batch))
-                target_updater.step()
+                logs.append(updater.update(batch))  # the targets move inside
         if uses_mer(cfg.algo):
             buffer.extend(flat)  # after the meta-updates, as in Riemer et al. Algorithm 1
         if agent.selector is not None:

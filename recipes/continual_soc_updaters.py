@@ -1,7 +1,8 @@
 """Parameter updaters for ``recipes/continual_soc.py``: plain Adam steps or Meta-Experience Replay.
 
 Both expose ``update(batch) -> dict of scalars`` and ``state_dict`` / ``load_state_dict`` so the
-loop and its checkpoints treat them alike; target networks are moved by ``SoftUpdate`` outside.
+loop and its checkpoints treat them alike; each moves the target networks (``SoftUpdate``) after
+its update, inside the compiled step for the plain updater.
 """
 
 from __future__ import annotations
@@ -14,28 +15,32 @@ from omegaconf import DictConfig
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.objectives import LossModule, SoftUpdate
 
-from torchrl_options.objectives import MetaExperienceReplay
+from torchrl_options.objectives import MetaExperienceReplay, UpdateStep
 
 
 class PlainUpdater:
-    """One Adam step on the summed ``loss_*`` entries (the non-MER algos)."""
+    """One Adam step on the summed ``loss_*`` entries and the polyak update (the non-MER algos),
+    one compiled function with ``compile.compile=true`` (:class:`UpdateStep`)."""
 
-    def __init__(self, loss: LossModule, lr: float, max_grad_norm: float) -> None:
-        self.loss = loss
+    def __init__(self, loss: LossModule, target_updater: SoftUpdate, cfg: DictConfig) -> None:
         self.params = [p for p in loss.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
-        self.max_grad_norm = max_grad_norm
+        compile_cfg = cfg.compile
+        # capturable: the step count lives on the device, as CUDA graphs need
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=float(cfg.optim.lr), capturable=bool(compile_cfg.cudagraphs)
+        )
+        self.step = UpdateStep(
+            loss,
+            self.optimizer,
+            target_updater,
+            max_grad_norm=float(cfg.optim.max_grad_norm),
+            compile=bool(compile_cfg.compile),
+            compile_mode=compile_cfg.compile_mode,
+            cudagraphs=bool(compile_cfg.cudagraphs),
+        )
 
     def update(self, batch) -> dict[str, torch.Tensor]:
-        out = self.loss(batch)
-        total = sum(value for key, value in out.items() if key.startswith("loss_"))
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm)
-        self.optimizer.step()
-        logs = {key: value.detach() for key, value in out.items() if value.numel() == 1}
-        logs["grad_norm"] = grad_norm.detach()
-        return logs
+        return dict(self.step(batch).items())
 
     def state_dict(self) -> dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict()}
@@ -47,8 +52,15 @@ class PlainUpdater:
 class MERUpdater:
     """Meta-Experience Replay updates: the current batch plus reservoir memories."""
 
-    def __init__(self, loss: LossModule, buffer: TensorDictReplayBuffer, cfg: DictConfig) -> None:
+    def __init__(
+        self,
+        loss: LossModule,
+        buffer: TensorDictReplayBuffer,
+        target_updater: SoftUpdate,
+        cfg: DictConfig,
+    ) -> None:
         mer_cfg = cfg.mer
+        self.target_updater = target_updater
         self.mer = MetaExperienceReplay(
             loss,
             buffer,
@@ -61,6 +73,8 @@ class MERUpdater:
             max_grad_norm=float(cfg.optim.max_grad_norm),
             extend_buffer=False,  # the loop writes each collected batch once, after its updates
             generator=torch.Generator().manual_seed(int(cfg.seed)),
+            compile=bool(cfg.compile.compile),
+            compile_mode=cfg.compile.compile_mode,
         )
         self.optimizer = None
         if mer_cfg.meta_optimizer == "adam":
@@ -69,6 +83,7 @@ class MERUpdater:
 
     def update(self, batch) -> dict[str, torch.Tensor]:
         out = self.mer.update(batch)
+        self.target_updater.step()
         return {key: value.detach() for key, value in out.items() if value.numel() == 1}
 
     def state_dict(self) -> dict[str, Any]:
@@ -83,10 +98,13 @@ class MERUpdater:
         self.mer.generator.set_state(state["generator"])
 
 
-def make_updater(cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer):
+def make_updater(
+    cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer, target_updater: SoftUpdate
+):
+    """MER or plain updates; either moves the targets after each update."""
     if uses_mer(cfg.algo):
-        return MERUpdater(loss, buffer, cfg)
-    return PlainUpdater(loss, float(cfg.optim.lr), float(cfg.optim.max_grad_norm))
+        return MERUpdater(loss, buffer, target_updater, cfg)
+    return PlainUpdater(loss, target_updater, cfg)
 
 
 def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate:

@@ -45,6 +45,7 @@ logger = logging.getLogger(__name__)
 ALGOS = ("sac", "sac_mer", "soc", "soc_moe", "soc_moe_mer")
 GATES = ("topk", "product_key", "softmax")
 SHARING = ("components", "options", "none")
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 class ConfigError(ValueError):
@@ -160,6 +161,24 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError(
             f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
             f"{per_batch}, itself a multiple of collector.num_workers={workers}"
+        )
+    compile_cfg = cfg.compile
+    if not isinstance(compile_cfg.compile, bool) or not isinstance(compile_cfg.cudagraphs, bool):
+        raise ConfigError(
+            "compile.compile and compile.cudagraphs must be true or false, got "
+            f"{compile_cfg.compile!r} and {compile_cfg.cudagraphs!r}"
+        )
+    if compile_cfg.compile_mode not in COMPILE_MODES:
+        raise ConfigError(
+            f"compile.compile_mode must be one of {', '.join(map(str, COMPILE_MODES))}, "
+            f"got {compile_cfg.compile_mode!r}"
+        )
+    if compile_cfg.cudagraphs and (
+        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
+    ):
+        raise ConfigError(
+            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
+            f"got device={cfg.device} algo={cfg.algo}"
         )
     if cfg.optim.updates_per_batch < 0:
         raise ConfigError(

@@ -58,6 +58,11 @@ mer:                     # Meta-Experience Replay (sac_mer, soc_moe_mer)
   memory_size: 50000     # reservoir capacity
   meta_optimizer: adam   # adam | none: Adam on the Reptile displacement (see the MER docs)
 
+compile:                 # torch.compile of the update step (TorchRL sota recipes' keys)
+  compile: false         # plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss
+  compile_mode: null     # torch.compile mode: null (default) | reduce-overhead | max-autotune
+  cudagraphs: false      # CUDA graphs over the compiled step (CUDA only; plain algos)
+
 collector:
   frames_per_batch: 250
   num_workers: 1         # > 1: MultiSyncCollector over processes

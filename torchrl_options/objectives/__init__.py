@@ -2,5 +2,6 @@
 
 from torchrl_options.objectives.mer import MetaExperienceReplay
 from torchrl_options.objectives.soc_loss import SoftOptionCriticLoss
+from torchrl_options.objectives.update_step import UpdateStep, compile_kwargs
 
-__all__ = ["MetaExperienceReplay", "SoftOptionCriticLoss"]
+__all__ = ["MetaExperienceReplay", "SoftOptionCriticLoss", "UpdateStep", "compile_kwargs"]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -15,6 +16,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer
 
 from torchrl_options.objectives._mer_utils import UpdateLog, check_arguments, flat_dot
+from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
 
@@ -94,6 +96,9 @@ class MetaExperienceReplay:
             Defaults to ``True``.
         parameters (iterable of tensors, optional): override the parameters to update.
         generator (torch.Generator, optional): RNG for ``current_batch_position="random"``.
+        compile (bool or dict): compile the loss forward and backward of every inner step with
+            ``torch.compile`` (``True``: its defaults; a dict: its kwargs). Defaults to ``False``.
+        compile_mode (str, optional): ``torch.compile``'s ``mode``.
 
     :meth:`update` returns a TensorDict with: every scalar entry of the loss averaged over
     all inner steps (``loss_*``, ``alpha``...), ``current_loss`` / ``memory_loss`` (summed loss
@@ -153,6 +158,8 @@ class MetaExperienceReplay:
         extend_buffer: bool = True,
         parameters: Iterable[torch.Tensor] | None = None,
         generator: torch.Generator | None = None,
+        compile: bool | dict[str, Any] = False,
+        compile_mode: str | None = None,
     ) -> None:
         check_arguments(
             inner_lr=inner_lr,
@@ -168,6 +175,10 @@ class MetaExperienceReplay:
             max_grad_norm=max_grad_norm,
         )
         self.loss_module = loss_module
+        # The loss forward (and, through AOTAutograd, its backward) is what costs: compile it;
+        # the SGD and Reptile steps are foreach ops already.
+        kwargs = compile_kwargs(compile, compile_mode)
+        self._loss_call = loss_module if kwargs is None else torch.compile(loss_module, **kwargs)
         self.replay_buffer = replay_buffer
         self.inner_lr = float(inner_lr)
         self.within_batch_meta_lr = float(within_batch_meta_lr)
@@ -232,7 +243,7 @@ class MetaExperienceReplay:
     def _loss(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         # A shallow copy: losses may write keys into their input, and the current batch
         # is reused for every inner batch and finally stored in the buffer.
-        out = self.loss_module(batch.copy())
+        out = self._loss_call(batch.copy())
         if not isinstance(out, TensorDictBase):
             raise TypeError(f"The loss module must return a TensorDict, got {type(out).__name__}.")
         loss_keys = [key for key in out.keys() if isinstance(key, str) and key.startswith("loss_")]
@@ -256,9 +267,10 @@ class MetaExperienceReplay:
     def _clip(self, grads: list[torch.Tensor]) -> list[torch.Tensor]:
         if self.max_grad_norm is None:
             return grads
-        norm = flat_dot(grads, grads).sqrt()
+        # one fused kernel per op over the parameter list (no Python loop over parameters)
+        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
         scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
-        return [g * scale for g in grads]
+        return torch._foreach_mul(grads, scale)
 
     @torch.no_grad()
     def _sgd_step(self, grads: list[torch.Tensor]) -> None:
@@ -269,8 +281,8 @@ class MetaExperienceReplay:
         """θ ← start + weight · (θ − start); a no-op (bit-exact) for weight = 1."""
         if weight == 1.0:
             return
-        for param, origin in zip(self.params, start):
-            param.copy_(origin + weight * (param - origin))
+        # start + w (θ - start) = θ + (1 - w) (start - θ)
+        torch._foreach_lerp_(self.params, start, 1.0 - weight)
 
     def _snapshot(self) -> list[torch.Tensor]:
         return [p.detach().clone() for p in self.params]
@@ -319,8 +331,8 @@ class MetaExperienceReplay:
                 self._interpolate(inner_start, self.within_batch_meta_lr)
         self._interpolate(start, self.across_batch_meta_lr)
         with torch.no_grad():
-            step = [param - origin for param, origin in zip(self.params, start)]
-            step_norm = flat_dot(step, step).sqrt()
+            step = torch._foreach_sub(self.params, start)
+            step_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(step)))
         if self.meta_optimizer is not None:
             self._outer_step(start)
         if self.extend_buffer:
@@ -380,8 +392,10 @@ class MetaExperienceReplay:
     def _outer_step(self, start: list[torch.Tensor]) -> None:
         # Reptile with an outer optimiser: the displacement is a pseudo-gradient, scaled
         # by 1/inner_lr so that SGD(lr=inner_lr) reproduces pure MER.
-        for param, origin in zip(self.params, start):
-            param.grad = (origin - param) / self.inner_lr
-            param.copy_(origin)
+        displacement = torch._foreach_sub(start, self.params)
+        torch._foreach_div_(displacement, self.inner_lr)
+        for param, grad in zip(self.params, displacement):
+            param.grad = grad  # an attribute per tensor: no foreach form
+        torch._foreach_copy_(self.params, start)
         self.meta_optimizer.step()
         self.meta_optimizer.zero_grad(set_to_none=True)

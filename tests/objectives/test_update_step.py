@@ -1,0 +1,162 @@
+"""UpdateStep and MER with ``compile``: the compiled step gives the eager step's results.
+
+Each case starts two copies of one loss from identical state, takes the same steps eagerly and
+compiled, and compares losses and parameters. ``aot_eager`` runs dynamo and AOTAutograd (the
+graph capture of forward, backward, optimizer and polyak update) without inductor's code
+generation; one case uses inductor itself (tiny networks: its compile time is the cost).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from tests.objectives.soc_nets import make_batch, make_loss
+from torchrl_options.objectives import MetaExperienceReplay, UpdateStep, compile_kwargs
+
+pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
+
+
+def _sac(width: int = 16) -> SACLoss:
+    spec = Bounded(-1.0, 1.0, (1,))
+    actor = ProbabilisticActor(
+        TensorDictModule(
+            nn.Sequential(MLP(in_features=3, out_features=2, num_cells=[width]), NormalParamExtractor()),
+            ["observation"], ["loc", "scale"],
+        ),
+        in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal, return_log_prob=True,
+    )  # fmt: skip
+    qvalue = ValueOperator(
+        MLP(in_features=4, out_features=1, num_cells=[width]), ["observation", "action"]
+    )
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
+    loss.make_value_estimator(gamma=0.9)
+    return loss
+
+
+def _sac_batch(b: int = 32, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(b, 3, generator=g),
+            "action": torch.rand(b, 1, generator=g) * 2 - 1,
+            "next": {
+                "observation": torch.randn(b, 3, generator=g),
+                "reward": torch.randn(b, 1, generator=g),
+                "done": torch.zeros(b, 1, dtype=torch.bool),
+                "terminated": torch.zeros(b, 1, dtype=torch.bool),
+            },
+        },
+        [b],
+    )
+
+
+def _steppers(loss, compile):
+    steps = []
+    for compiled in (False, compile):
+        copy_ = copy.deepcopy(loss)
+        optim = torch.optim.Adam(copy_.parameters(), lr=1e-2)
+        steps.append(
+            (
+                copy_,
+                UpdateStep(
+                    copy_, optim, SoftUpdate(copy_, tau=0.1), max_grad_norm=1.0, compile=compiled
+                ),
+            )
+        )
+    return steps
+
+
+def _run_and_compare(loss, batches, compile, seed=0):
+    (eager_loss, eager), (compiled_loss, compiled) = _steppers(loss, compile)
+    for batch in batches:
+        torch.manual_seed(seed)
+        expected = eager(batch.clone())
+        torch.manual_seed(seed)
+        got = compiled(batch.clone())
+        for key in ("loss_actor", "loss_qvalue", "grad_norm"):
+            if key in expected.keys():
+                torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-5)
+    for (key, a), b in zip(eager_loss.state_dict().items(), compiled_loss.state_dict().values()):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=key)
+    return eager_loss, compiled_loss
+
+
+def test_compile_kwargs_rejects_other_values():
+    assert compile_kwargs(True) == {} and compile_kwargs({"backend": "eager"}, "default") == {
+        "backend": "eager"
+    }
+    with pytest.raises(ValueError, match="compile must be a bool or a dict"):
+        compile_kwargs("yes")
+
+
+def test_cudagraphs_needs_cuda_parameters():
+    loss = _sac()
+    with pytest.raises(ValueError, match="cudagraphs=True needs CUDA"):
+        UpdateStep(loss, torch.optim.Adam(loss.parameters()), cudagraphs=True)
+
+
+def test_update_step_moves_targets_and_reports_the_unclipped_grad_norm():
+    loss = _sac()
+    optim = torch.optim.SGD(loss.parameters(), lr=0.1)
+    step = UpdateStep(loss, optim, SoftUpdate(loss, tau=0.5), max_grad_norm=1e-3)
+    target = loss.target_qvalue_network_params.clone()
+    out = step(_sac_batch())
+    assert out["grad_norm"] > 1e-3  # measured before clipping
+    moved = [
+        not torch.equal(a, b)
+        for a, b in zip(
+            target.values(True, True), loss.target_qvalue_network_params.values(True, True)
+        )
+    ]
+    assert all(moved)
+    assert all(p.grad is None for p in loss.parameters())  # zero_grad(set_to_none=True)
+
+
+def test_compiled_soc_step_matches_eager_aot_eager():
+    torch.manual_seed(0)
+    loss = make_loss(hidden=8, epsilon=0.1)
+    loss.make_value_estimator(gamma=0.9)
+    batches = [make_batch(batch=16, seed=s) for s in range(2)]
+    eager_loss, _ = _run_and_compare(loss, batches, {"backend": "aot_eager"})
+    assert not torch.equal(  # it trained
+        next(iter(eager_loss.parameters())), next(iter(loss.parameters()))
+    )
+
+
+@pytest.mark.slow
+def test_compiled_step_matches_eager_with_inductor():
+    torch.manual_seed(0)
+    _run_and_compare(_sac(width=8), [_sac_batch(b=16, seed=s) for s in range(2)], True)
+
+
+def test_mer_with_a_compiled_loss_matches_eager():
+    torch.manual_seed(0)
+    base = make_loss(hidden=8, epsilon=0.1)
+    base.make_value_estimator(gamma=0.9)
+    results = []
+    for compiled in (False, {"backend": "aot_eager"}):
+        loss = copy.deepcopy(base)
+        memory = TensorDictReplayBuffer(storage=LazyTensorStorage(64), sampler=RandomSampler())
+        memory.extend(make_batch(batch=32, seed=9))
+        mer = MetaExperienceReplay(
+            loss, memory, inner_lr=1e-2, within_batch_meta_lr=0.5, across_batch_meta_lr=0.5,
+            memory_batch_size=16, max_grad_norm=1.0, extend_buffer=False, compile=compiled,
+            generator=torch.Generator().manual_seed(0),
+        )  # fmt: skip
+        torch.manual_seed(1)
+        outs = [mer.update(make_batch(batch=16, seed=s)) for s in range(2)]
+        results.append((loss, outs))
+    (eager_loss, eager_outs), (compiled_loss, compiled_outs) = results
+    for a, b in zip(eager_outs, compiled_outs):
+        torch.testing.assert_close(b["current_loss"], a["current_loss"], rtol=1e-4, atol=1e-5)
+    for a, b in zip(eager_loss.parameters(), compiled_loss.parameters()):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)

@@ -1,0 +1,154 @@
+"""One optimisation step of a TorchRL loss, optionally compiled as one function.
+
+The step of TorchRL's sota recipes (``sota-implementations/sac/sac.py``: ``update``): loss
+forward, backward of the summed ``loss_*`` entries, optional gradient clipping, optimizer step,
+``zero_grad`` and the target update, traced by ``torch.compile`` as a whole when asked, and
+captured in CUDA graphs by tensordict's ``CudaGraphModule`` on a GPU.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.objectives import TargetNetUpdater
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["UpdateStep", "compile_kwargs"]
+
+
+def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
+    """``torch.compile`` keyword arguments from a ``compile`` switch, or ``None`` when off.
+
+    ``compile`` is ``False`` (eager), ``True`` (``torch.compile`` defaults, inductor) or a dict
+    of ``torch.compile`` keyword arguments (e.g. ``{"backend": "aot_eager"}``); ``mode`` is
+    ``torch.compile``'s ``mode`` (``None``/``"default"``, ``"reduce-overhead"``,
+    ``"max-autotune"``...).
+
+    Examples:
+        >>> compile_kwargs(False) is None
+        True
+        >>> compile_kwargs(True, mode="max-autotune")
+        {'mode': 'max-autotune'}
+    """
+    if compile is False or compile is None:
+        return None
+    if compile is True:
+        kwargs: dict[str, Any] = {}
+    elif isinstance(compile, dict):
+        kwargs = dict(compile)
+    else:
+        raise ValueError(
+            f"compile must be a bool or a dict of torch.compile kwargs, got {compile!r}."
+        )
+    if mode not in (None, "default"):
+        kwargs["mode"] = mode
+    return kwargs
+
+
+class UpdateStep:
+    """``step(batch) -> TensorDict``: one gradient step of ``loss_module`` on ``batch``.
+
+    Runs ``loss_module(batch)``, back-propagates the sum of its ``loss_*`` entries, clips the
+    gradient norm of the optimizer's parameters (``max_grad_norm``), steps the optimizer,
+    zeroes the gradients and moves the targets (``target_updater.step()``). Returns the loss's
+    scalar outputs, detached, plus ``grad_norm`` (the norm before clipping; NaN without
+    clipping).
+
+    With ``compile`` the whole step is one ``torch.compile``'d function, as in TorchRL's sota
+    recipes: dynamo traces the loss, the optimizer's foreach update and the polyak update,
+    AOTAutograd compiles the backward. Build the optimizer with ``foreach=True`` (default on
+    CPU and CUDA) or ``fused=True``; on a GPU ``capturable=True`` is needed for
+    ``cudagraphs``. The first calls compile (about a minute per graph on a CPU; the inductor
+    FX-graph cache, on by default, makes a second process with the same shapes pay much
+    less).
+
+    Args:
+        loss_module: a TorchRL ``LossModule`` (any module returning ``loss_*`` entries).
+        optimizer: over the loss's parameters.
+        target_updater: e.g. :class:`torchrl.objectives.SoftUpdate`; ``None`` skips it.
+
+    Keyword Args:
+        max_grad_norm (float, optional): clip the global gradient norm. Defaults to ``None``.
+        compile (bool or dict): ``True`` or ``torch.compile`` kwargs to compile the step.
+            Defaults to ``False``.
+        compile_mode (str, optional): ``torch.compile``'s ``mode``.
+        cudagraphs (bool): wrap the step in ``tensordict.nn.CudaGraphModule`` (CUDA only).
+        cudagraph_warmup (int): eager calls before the graph is captured. Defaults to 5.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> class MSELoss(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.net = TensorDictModule(torch.nn.Linear(3, 1), ["x"], ["pred"])
+        ...     def forward(self, td):
+        ...         td = self.net(td.copy())
+        ...         return TensorDict({"loss_mse": (td["pred"] - td["y"]).pow(2).mean()})
+        >>> loss = MSELoss()
+        >>> step = UpdateStep(loss, torch.optim.SGD(loss.parameters(), lr=0.1), max_grad_norm=1.0)
+        >>> td = TensorDict({"x": torch.randn(8, 3), "y": torch.randn(8, 1)}, [8])
+        >>> first = step(td)["loss_mse"]
+        >>> bool(step(td)["loss_mse"] < first)
+        True
+    """
+
+    def __init__(
+        self,
+        loss_module: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        target_updater: TargetNetUpdater | None = None,
+        *,
+        max_grad_norm: float | None = None,
+        compile: bool | dict[str, Any] = False,
+        compile_mode: str | None = None,
+        cudagraphs: bool = False,
+        cudagraph_warmup: int = 5,
+    ) -> None:
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be None or > 0, got {max_grad_norm!r}.")
+        self.loss_module = loss_module
+        self.optimizer = optimizer
+        self.target_updater = target_updater
+        self.max_grad_norm = max_grad_norm
+        self.params = [p for group in optimizer.param_groups for p in group["params"]]
+        self._step = self._eager_step
+        kwargs = compile_kwargs(compile, compile_mode)
+        if kwargs is not None:
+            self._step = torch.compile(self._eager_step, **kwargs)
+        if cudagraphs:
+            device = self.params[0].device if self.params else torch.device("cpu")
+            if device.type != "cuda":
+                raise ValueError(f"cudagraphs=True needs CUDA parameters, got device={device}.")
+            from tensordict.nn import CudaGraphModule
+
+            self._step = CudaGraphModule(
+                self._step, in_keys=[], out_keys=[], warmup=cudagraph_warmup
+            )
+
+    def _eager_step(self, batch: TensorDictBase) -> TensorDictBase:
+        out = self.loss_module(batch)
+        total = sum(out.get(key) for key in out.keys() if str(key).startswith("loss_"))
+        total.backward()
+        if self.max_grad_norm is not None:
+            grad_norm = torch.nn.utils.clip_grad_norm_(
+                self.params, self.max_grad_norm, foreach=True
+            )
+        else:
+            grad_norm = torch.full((), float("nan"), device=total.device)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.target_updater is not None:
+            self.target_updater.step()
+        scalars = {key: value.detach() for key, value in out.items() if value.numel() == 1}
+        scalars["grad_norm"] = grad_norm.detach()
+        return TensorDict(scalars, batch_size=[])
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        return self._step(batch)
