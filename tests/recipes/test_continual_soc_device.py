@@ -99,7 +99,9 @@ def test_builders_put_the_learner_on_cfg_device(utils, algo, extra):
     buffer.extend(data.reshape(-1))
     batch = buffer.sample()
     assert not _leaves_off_device(batch, device)
-    updater = updaters.make_updater(cfg, agent.loss, buffer)
+    updater = updaters.make_updater(
+        cfg, agent.loss, buffer, updaters.make_target_updater(cfg, agent.loss)
+    )
     logs = updater.update(batch)
     assert not _off_device(logs.items(), device)
 
