@@ -1,0 +1,53 @@
+"""The recipe's ``compile.*`` keys: validated up front, and they reach the updaters.
+
+Compiling takes a minute per graph on this CPU, so these tests check the wiring (what is
+compiled, which configs are refused); ``tests/objectives/test_update_step.py`` checks that a
+compiled step gives the eager step's results.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.recipes.test_continual_soc_device import TINY, _compose, utils  # noqa: F401
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["compile.compile=maybe"], "compile.compile and compile.cudagraphs must be true or false"),
+        (["compile.compile_mode=fastest"], "compile.compile_mode must be one of"),
+        (["compile.cudagraphs=true"], "compile.cudagraphs=true needs device=cuda"),
+        (
+            ["compile.cudagraphs=true", "algo=sac_mer", "device=cpu"],
+            "compile.cudagraphs=true needs device=cuda and a plain algo",
+        ),
+    ],
+)
+def test_bad_compile_config_is_refused(utils, overrides, match):  # noqa: F811
+    u, _ = utils
+    with pytest.raises(u.ConfigError, match=match):
+        u.validate_config(_compose([*TINY, *overrides]))
+
+
+@pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
+@pytest.mark.parametrize("compiled", [False, True])
+def test_compile_key_reaches_the_updater(utils, algo, compiled):  # noqa: F811
+    u, updaters = utils
+    cfg = _compose([f"algo={algo}", f"compile.compile={str(compiled).lower()}", *TINY])
+    u.validate_config(cfg)
+    env = u.make_env(cfg, seed=0)
+    try:
+        agent = u.make_agent(cfg, env)
+    finally:
+        env.close()
+    buffer = u.make_replay_buffer(cfg)
+    updater = updaters.make_updater(
+        cfg, agent.loss, buffer, updaters.make_target_updater(cfg, agent.loss)
+    )
+    if u.uses_mer(algo):
+        call = updater.mer._loss_call
+        assert (call is not agent.loss) == compiled
+    else:
+        call = updater.step._step
+        assert hasattr(call, "_torchdynamo_orig_callable") == compiled
