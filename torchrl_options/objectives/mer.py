@@ -179,6 +179,8 @@ class MetaExperienceReplay:
         # the SGD and Reptile steps are foreach ops already.
         kwargs = compile_kwargs(compile, compile_mode)
         self._loss_call = loss_module if kwargs is None else torch.compile(loss_module, **kwargs)
+        in_keys = getattr(loss_module, "in_keys", None)
+        self._loss_in_keys = list(in_keys) if isinstance(in_keys, (list, tuple)) else None
         self.replay_buffer = replay_buffer
         self.inner_lr = float(inner_lr)
         self.within_batch_meta_lr = float(within_batch_meta_lr)
@@ -243,7 +245,13 @@ class MetaExperienceReplay:
     def _loss(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         # A shallow copy: losses may write keys into their input, and the current batch
         # is reused for every inner batch and finally stored in the buffer.
-        out = self._loss_call(batch.copy())
+        if self._loss_call is not self.loss_module and self._loss_in_keys is not None:
+            # compiled: one key set for current and memory batches (a replay buffer adds
+            # its own keys), else dynamo guards on the key count and compiles twice
+            batch = batch.select(*self._loss_in_keys, strict=False)
+        else:
+            batch = batch.copy()
+        out = self._loss_call(batch)
         if not isinstance(out, TensorDictBase):
             raise TypeError(f"The loss module must return a TensorDict, got {type(out).__name__}.")
         loss_keys = [key for key in out.keys() if isinstance(key, str) and key.startswith("loss_")]
