@@ -81,12 +81,17 @@ from torchrl_options.checkpoint import (
     save_checkpoint,
     set_rng_states,
 )
+from torchrl_options.data import drop_non_finite
 from torchrl_options.envs import eval_mode, evaluate_modes
 from torchrl_options.evaluation import plot_learning_curves, plot_performance_matrix
 from torchrl_options.modules import moe_expert_usage
 from torchrl_options.modules.option_stats import option_log_dict
 
 log = logging.getLogger("continual_soc")
+
+
+class TrainingDiverged(RuntimeError):
+    """``optim.max_consecutive_skips`` updates in a row had a non-finite loss or gradient."""
 
 
 def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
@@ -189,16 +194,25 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         state["next_eval"] = int(cfg.eval.interval_frames)
 
     started = time.time()
+    consecutive_skips = 0
     for data in collector:
         frames_in_batch = data.numel()
         state["frames"] += frames_in_batch
         frames = state["frames"]
-        flat = data.reshape(-1)
-        if not uses_mer(cfg.algo):
+        flat, bad_keys = drop_non_finite(data.reshape(-1))  # never into a buffer or an update
+        if bad_keys:
+            state["non_finite_transitions"] = state.get("non_finite_transitions", 0) + (
+                frames_in_batch - flat.shape[0]
+            )
+            if state["non_finite_transitions"] == frames_in_batch - flat.shape[0]:
+                log.warning("dropped transitions with non-finite values in %s", bad_keys)
+        if not uses_mer(cfg.algo) and flat.shape[0]:
             buffer.extend(flat)
         logs = []
-        if frames >= int(cfg.optim.init_random_frames) and len(buffer) + frames_in_batch >= int(
-            cfg.optim.batch_size
+        if (
+            flat.shape[0]
+            and frames >= int(cfg.optim.init_random_frames)
+            and len(buffer) + flat.shape[0] >= int(cfg.optim.batch_size)
         ):
             for _ in range(int(cfg.optim.updates_per_batch)):
                 if uses_mer(cfg.algo):
@@ -210,7 +224,19 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 else:
                     batch = buffer.sample()
                 logs.append(updater.update(batch))  # the targets move inside
-        if uses_mer(cfg.algo):
+                if float(logs[-1]["update_skipped"]):  # non-finite: not applied
+                    state["skipped_updates"] = state.get("skipped_updates", 0) + 1
+                    consecutive_skips += 1
+                    if consecutive_skips >= int(cfg.optim.max_consecutive_skips):
+                        progress.close()  # the error line starts a line of its own
+                        raise TrainingDiverged(
+                            f"{consecutive_skips} consecutive updates had a non-finite loss or "
+                            f"gradient at frame {frames} and were skipped; the last good "
+                            f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}"
+                        )
+                else:
+                    consecutive_skips = 0
+        if uses_mer(cfg.algo) and flat.shape[0]:
             buffer.extend(flat)  # after the meta-updates, as in Riemer et al. Algorithm 1
         if agent.selector is not None:
             agent.selector.step(frames_in_batch)
@@ -219,6 +245,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
         scalars = {
             "train/reward": data["next", "reward"].mean().item(),
+            "train/non_finite_transitions": float(state.get("non_finite_transitions", 0)),
+            "train/skipped_updates": float(state.get("skipped_updates", 0)),
             "train/task": float(task_of(frames)),
         }
         scalars["train/mode"] = (
@@ -361,6 +389,9 @@ def main(cfg: DictConfig) -> None:
         # One line and exit code 2, like a command-line usage error.
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -63,9 +63,8 @@ class RunLogger:
         return None if self.wandb is None else self.wandb.experiment.id
 
     def log_scalars(self, values: dict[str, float], step: int) -> None:
-        clean = {
-            k: float(v) for k, v in values.items() if v is not None and math.isfinite(float(v))
-        }
+        # non-finite values are logged as such (NaN / inf), never dropped
+        clean = {k: float(v) for k, v in values.items() if v is not None}
         for lg in self.loggers:
             lg.log_metrics(clean, step=step)  # one W&B row per step, not one per scalar
 

@@ -154,6 +154,7 @@ def validate_config(cfg: DictConfig) -> None:
         ("checkpoint.interval_frames", cfg.checkpoint.interval_frames),
         ("model.hidden", cfg.model.hidden),
         ("model.num_options", cfg.model.num_options),
+        ("optim.max_consecutive_skips", cfg.optim.max_consecutive_skips),
     ):
         positive_int(key, value)
     workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch

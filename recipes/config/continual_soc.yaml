@@ -43,6 +43,7 @@ optim:
   init_random_frames: 1000
   buffer_size: 100000
   max_grad_norm: 10.0
+  max_consecutive_skips: 100 # non-finite updates are skipped; this many in a row stop the run
 
 exploration:             # epsilon of the epsilon-greedy policy over options
   eps_init: 0.5

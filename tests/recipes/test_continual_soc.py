@@ -4,6 +4,7 @@ SIGKILL + resume, two collector workers. Real dm_control, real collectors, real 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -104,8 +105,11 @@ def check_offline_run_holds_what_sync_uploads(
     for row in history:
         last.update(row)
     for key, value in last.items():
-        if not key.startswith("_"):
-            assert summary[key] == value, (key, summary.get(key), value)
+        if not key.startswith("_"):  # NaN is logged as NaN (never dropped): equal as NaN
+            same = summary[key] == value or (
+                isinstance(value, float) and math.isnan(value) and math.isnan(summary[key])
+            )
+            assert same, (key, summary.get(key), value)
     for name, value in results["metrics"].items():
         if value is not None:
             assert summary[f"final/{name}"] == pytest.approx(value), name

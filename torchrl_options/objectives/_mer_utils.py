@@ -98,6 +98,8 @@ class UpdateLog:
         self.dots: list[torch.Tensor] = []
         self.alignment_dots: list[torch.Tensor] = []
         self.num_memory_batches = 0
+        self.skipped_steps = 0  # inner SGD steps not applied: non-finite loss or gradient
+        self.update_skipped = False  # the whole update undone (θ restored to θ₀)
 
     def add(self, out: TensorDictBase, total: torch.Tensor, is_current: bool) -> None:
         self.num_steps += 1
@@ -130,5 +132,7 @@ class UpdateLog:
             num_memory_batches=torch.tensor(self.num_memory_batches),
             num_inner_steps=torch.tensor(self.num_steps),
             meta_step_norm=step_norm.detach(),
+            skipped_inner_steps=torch.tensor(float(self.skipped_steps)),
+            update_skipped=torch.tensor(float(self.update_skipped)),
         )
         return TensorDict(out, batch_size=[])

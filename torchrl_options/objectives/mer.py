@@ -281,7 +281,12 @@ class MetaExperienceReplay:
         return torch._foreach_mul(grads, scale)
 
     @torch.no_grad()
-    def _sgd_step(self, grads: list[torch.Tensor]) -> None:
+    def _sgd_step(self, grads: list[torch.Tensor], log: UpdateLog) -> None:
+        # a non-finite gradient is never applied: one NaN would reach every parameter
+        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        if not torch.isfinite(norm):
+            log.skipped_steps += 1
+            return
         torch._foreach_add_(self.params, grads, alpha=-self.inner_lr)
 
     @torch.no_grad()
@@ -341,7 +346,12 @@ class MetaExperienceReplay:
         with torch.no_grad():
             step = torch._foreach_sub(self.params, start)
             step_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(step)))
-        if self.meta_optimizer is not None:
+            if not torch.isfinite(step_norm):  # never keep non-finite parameters
+                torch._foreach_copy_(self.params, start)
+                log.update_skipped = True
+        if log.skipped_steps == log.num_steps:
+            log.update_skipped = True  # nothing was applied
+        if self.meta_optimizer is not None and not log.update_skipped:
             self._outer_step(start)
         if self.extend_buffer:
             self.replay_buffer.extend(batch)
@@ -366,7 +376,7 @@ class MetaExperienceReplay:
                     memory_grads = self._grads(self._loss(memory[0])[0])
             elif memory_grads is None:
                 memory_grads = grads  # the first memory batch of the sequence
-            self._sgd_step(self._clip(grads))
+            self._sgd_step(self._clip(grads), log)
         if memory:
             with torch.no_grad():
                 log.add_alignment(current_grads, memory_grads)
@@ -377,7 +387,7 @@ class MetaExperienceReplay:
         current_total, current_out = self._loss(batch)
         log.add(current_out, current_total, True)
         if not memory:
-            self._sgd_step(self._clip(self._grads(current_total)))
+            self._sgd_step(self._clip(self._grads(current_total)), log)
             return
         # Double backward only when the dot product is differentiated (alignment_coef > 0).
         differentiate = self.alignment_coef > 0
@@ -394,7 +404,7 @@ class MetaExperienceReplay:
             with torch.no_grad():
                 log.add_alignment(current_grads, grads)
         log.alignment_dots.append(torch.stack(dots).mean())
-        self._sgd_step(self._clip(self._grads(objective)))
+        self._sgd_step(self._clip(self._grads(objective)), log)
 
     @torch.no_grad()
     def _outer_step(self, start: list[torch.Tensor]) -> None:

@@ -56,8 +56,10 @@ class UpdateStep:
     Runs ``loss_module(batch)``, back-propagates the sum of its ``loss_*`` entries, clips the
     gradient norm of the optimizer's parameters (``max_grad_norm``), steps the optimizer,
     zeroes the gradients and moves the targets (``target_updater.step()``). Returns the loss's
-    scalar outputs, detached, plus ``grad_norm`` (the norm before clipping; NaN without
-    clipping).
+    scalar outputs, detached, plus ``grad_norm`` (the norm before clipping) and
+    ``update_skipped``: an update whose loss or gradient norm is not finite is never applied
+    (neither the optimizer nor the targets move); ``num_skipped`` and ``consecutive_skipped``
+    count such updates.
 
     With ``compile`` the whole step is one ``torch.compile``'d function, as in TorchRL's sota
     recipes: dynamo traces the loss, the optimizer's foreach update and the polyak update,
@@ -118,6 +120,8 @@ class UpdateStep:
         self.target_updater = target_updater
         self.max_grad_norm = max_grad_norm
         self.params = [p for group in optimizer.param_groups for p in group["params"]]
+        self.num_skipped = 0  # updates not applied: non-finite loss or gradient
+        self.consecutive_skipped = 0
         self._step = self._eager_step
         kwargs = compile_kwargs(compile, compile_mode)
         if kwargs is not None:
@@ -136,19 +140,37 @@ class UpdateStep:
         out = self.loss_module(batch)
         total = sum(out.get(key) for key in out.keys() if str(key).startswith("loss_"))
         total.backward()
+        grads = [p.grad for p in self.params if p.grad is not None]
         if self.max_grad_norm is not None:
             grad_norm = torch.nn.utils.clip_grad_norm_(
                 self.params, self.max_grad_norm, foreach=True
             )
+        elif grads:
+            grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
         else:
-            grad_norm = torch.full((), float("nan"), device=total.device)
-        self.optimizer.step()
+            grad_norm = torch.zeros((), device=total.device)
+        finite = torch.isfinite(total) & torch.isfinite(grad_norm)
+        if finite:  # a non-finite loss or gradient is never applied (nor are the targets moved)
+            self.optimizer.step()
+            if self.target_updater is not None:
+                self.target_updater.step()
         self.optimizer.zero_grad(set_to_none=True)
-        if self.target_updater is not None:
-            self.target_updater.step()
         scalars = {key: value.detach() for key, value in out.items() if value.numel() == 1}
         scalars["grad_norm"] = grad_norm.detach()
+        scalars["update_skipped"] = (~finite).float().detach()
         return TensorDict(scalars, batch_size=[])
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        return self._step(batch)
+        out = self._step(batch)
+        if bool(out["update_skipped"]):
+            self.num_skipped += 1
+            self.consecutive_skipped += 1
+            if self.num_skipped == 1:
+                logger.warning(
+                    "UpdateStep skipped an update with a non-finite loss or gradient "
+                    "(loss outputs: %s); skips are counted in `num_skipped`.",
+                    {k: float(v) for k, v in out.items() if k.startswith("loss_")},
+                )
+        else:
+            self.consecutive_skipped = 0
+        return out
