@@ -5,13 +5,19 @@ from __future__ import annotations
 
 import pytest
 import torch
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from tests.objectives.soc_nets import make_batch, make_loss
 from tests.objectives.test_update_step import _sac, _sac_batch
 from torchrl_options.data import drop_non_finite
-from torchrl_options.objectives import MetaExperienceReplay, UpdateStep
+from torchrl_options.modules import (
+    make_intra_option_actor,
+    make_intra_option_critic,
+    make_option_value_critic,
+    make_termination_head,
+)
+from torchrl_options.objectives import MetaExperienceReplay, SoftOptionCriticLoss, UpdateStep
 
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
@@ -41,22 +47,40 @@ def test_non_finite_rows_are_dropped_and_their_keys_named(key, value):
     assert none == [] and clean.shape == (8,)
 
 
+def _soc_moe() -> SoftOptionCriticLoss:
+    spec = Bounded(-1.0, 1.0, (1,))
+    loss = SoftOptionCriticLoss(
+        make_intra_option_actor(2, spec, 2, backbone="moe", num_experts=4, k=2, num_cells=8),
+        make_intra_option_critic(2, spec, 2, num_cells=8),
+        make_option_value_critic(2, 2, num_cells=8),
+        make_termination_head(2, 2, num_cells=8),
+        num_options=2,
+        epsilon=0.1,
+    )
+    loss.make_value_estimator(gamma=0.9)
+    return loss
+
+
 @pytest.mark.parametrize("key", KEYS)
-@pytest.mark.parametrize("which", ["sac", "soc"])
-def test_a_non_finite_update_is_skipped_and_counted(which, key):
+@pytest.mark.parametrize("which, value", [("sac", float("nan")), ("sac", float("inf")),
+                                          ("soc", float("nan")), ("soc_moe", float("inf"))])  # fmt: skip
+def test_a_non_finite_update_is_skipped_and_counted(which, value, key):
     torch.manual_seed(0)
     if which == "sac":
         loss, batch = _sac(), _sac_batch(b=16)
     else:
-        loss = make_loss(hidden=8, epsilon=0.1)
-        loss.make_value_estimator(gamma=0.9)
+        if which == "soc":
+            loss = make_loss(hidden=8, epsilon=0.1)
+            loss.make_value_estimator(gamma=0.9)
+        else:
+            loss = _soc_moe()
         batch = make_batch(batch=16)
     step = UpdateStep(
         loss, torch.optim.Adam(loss.parameters(), lr=1e-2), SoftUpdate(loss, tau=0.5),
         max_grad_norm=10.0,
     )  # fmt: skip
     before = _state(loss)
-    out = step(_poison(batch, key))
+    out = step(_poison(batch, key, value=value))
     assert float(out["update_skipped"]) == 1.0 and step.num_skipped == 1
     after = _state(loss)
     for name, value in before.items():  # online and target parameters untouched
