@@ -41,7 +41,8 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
     )
 )
 
-import logging  # noqa: E402
+import json  # noqa: E402
+import logging
 import sys
 import time
 from pathlib import Path
@@ -76,6 +77,7 @@ from continual_soc_utils import (
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_options.checkpoint import (
+    CheckpointError,
     get_rng_states,
     load_checkpoint,
     save_checkpoint,
@@ -92,6 +94,31 @@ log = logging.getLogger("continual_soc")
 
 class TrainingDiverged(RuntimeError):
     """``optim.max_consecutive_skips`` updates in a row had a non-finite loss or gradient."""
+
+
+# Keys that cannot change a result: they may differ between a run and its resumption.
+RESUMABLE_KEYS = ("run_dir", "resume", "logger", "eval.video")
+
+
+def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
+    """``"key: saved -> now"`` for every result-changing key that differs from ``saved``."""
+
+    def flat(tree, prefix=""):
+        if isinstance(tree, dict):
+            for key, value in tree.items():
+                yield from flat(value, f"{prefix}{key}.")
+        else:
+            yield prefix[:-1], tree
+
+    before = dict(flat(saved))
+    now = dict(flat(OmegaConf.to_container(cfg, resolve=True)))
+    out = []
+    for key in sorted(set(before) | set(now)):
+        if any(key == k or key.startswith(k + ".") for k in RESUMABLE_KEYS):
+            continue
+        if before.get(key, "<absent>") != now.get(key, "<absent>"):
+            out.append(f"{key}: {before.get(key, '<absent>')!r} -> {now.get(key, '<absent>')!r}")
+    return out
 
 
 def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
@@ -137,7 +164,19 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 f"resume=true: the checkpoint in {run_dir} was trained on tasks {saved_tasks}, "
                 f"but env.tasks names {tasks}"
             )
+        differing = config_differences(checkpoint.get("config", {}), cfg)
+        if differing:
+            raise ConfigError(
+                f"resume=true: the config differs from the checkpoint's in {run_dir} in "
+                + "; ".join(differing)
+                + " (only run_dir, resume, logger.* and eval.video may change on resume)"
+            )
         state.update(checkpoint["progress"])
+        results_path = run_dir / "results.json"
+        if state["frames"] >= total_frames and results_path.exists():
+            log.info("resume=true: the run in %s is finished; nothing to do", run_dir)
+            print(f"the run in {run_dir} is already finished ({state['frames']} frames)")
+            return json.loads(results_path.read_text())
         log.info("resuming from %s at frame %d", ckpt_path, state["frames"])
     elif cfg.resume:
         log.warning("resume=true but no checkpoint in %s: starting from scratch", run_dir)
@@ -389,7 +428,7 @@ def main(cfg: DictConfig) -> None:
         # One line and exit code 2, like a command-line usage error.
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    except TrainingDiverged as err:
+    except (TrainingDiverged, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
 

@@ -91,3 +91,58 @@ def test_replay_buffer_state_round_trips_through_a_checkpoint(tmp_path):
     assert len(restored) == 4
     torch.testing.assert_close(restored[:4]["obs"], buffer[:4]["obs"])
     torch.testing.assert_close(restored[:4]["next", "reward"], buffer[:4]["next", "reward"])
+
+
+# --- damaged files (issue 15): one clear error naming the file, the previous one offered ----
+def _two_checkpoints(tmp_path):
+    from torchrl_options.checkpoint import save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"step": 1, "weights": torch.arange(4096.0)})
+    save_checkpoint(path, {"step": 2, "weights": torch.arange(4096.0) * 2})
+    return path
+
+
+def test_the_replaced_checkpoint_is_kept_as_prev(tmp_path):
+    from torchrl_options.checkpoint import load_checkpoint, previous_checkpoint
+
+    path = _two_checkpoints(tmp_path)
+    assert load_checkpoint(path)["step"] == 2
+    assert load_checkpoint(previous_checkpoint(path))["step"] == 1
+
+
+def _flip_bytes(path, count=64):
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    for i in range(middle, middle + count):
+        data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "damage",
+    ["flip", "truncate", "empty", "text"],
+)
+def test_a_damaged_checkpoint_raises_one_clear_error_naming_it_and_the_previous(tmp_path, damage):
+    from torchrl_options.checkpoint import CheckpointError, load_checkpoint
+
+    path = _two_checkpoints(tmp_path)
+    if damage == "flip":
+        _flip_bytes(path)
+    elif damage == "truncate":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        path.write_text("not a checkpoint\n")
+    with pytest.raises(CheckpointError, match="checkpoint .*checkpoint.pt is damaged") as info:
+        load_checkpoint(path)
+    assert "checkpoint.pt.prev is intact" in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_a_missing_checkpoint_is_file_not_found(tmp_path):
+    from torchrl_options.checkpoint import load_checkpoint
+
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        load_checkpoint(tmp_path / "nothing.pt")

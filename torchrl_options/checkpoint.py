@@ -24,6 +24,8 @@ import torch
 from tensordict import TensorDictBase
 
 __all__ = [
+    "CheckpointError",
+    "previous_checkpoint",
     "save_checkpoint",
     "load_checkpoint",
     "to_weights_only",
@@ -76,12 +78,45 @@ def to_weights_only(obj: Any) -> Any:
     )
 
 
-def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> Path:
+class CheckpointError(RuntimeError):
+    """A checkpoint file that cannot be trusted: truncated, corrupted or not a checkpoint."""
+
+
+def previous_checkpoint(path: str | os.PathLike[str]) -> Path:
+    """Where :func:`save_checkpoint` keeps the checkpoint it replaced: ``<name>.prev``."""
+    path = Path(path)
+    return path.with_name(path.name + ".prev")
+
+
+def _keep_previous(path: Path) -> None:
+    # A hard link, swapped in atomically: `path` itself is never missing, and `.prev` is
+    # always either the old previous checkpoint or the one being replaced.
+    prev = previous_checkpoint(path)
+    link = path.with_name(f".{path.name}.prev.tmp")
+    if link.exists():
+        link.unlink()
+    try:
+        os.link(path, link)
+    except OSError:  # no hard links on this file system: a copy
+        import shutil
+
+        shutil.copyfile(path, link)
+    os.replace(link, prev)
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str], state: Mapping[str, Any], *, keep_previous: bool = True
+) -> Path:
     """Write ``state`` to ``path`` atomically (temp file, fsync, rename, fsync the directory).
 
     Args:
         path: destination file; its directory is created if missing.
         state: a mapping convertible by :func:`to_weights_only`.
+
+    Keyword Args:
+        keep_previous (bool): keep the checkpoint being replaced as ``<name>.prev``
+            (:func:`previous_checkpoint`), the fallback when the newest one is damaged.
+            Defaults to ``True``.
 
     Returns:
         The destination path.
@@ -103,6 +138,8 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
             torch.save(payload, handle)
             handle.flush()
             os.fsync(handle.fileno())
+        if keep_previous and path.exists():
+            _keep_previous(path)
         os.replace(tmp_name, path)
     except BaseException:
         if os.path.exists(tmp_name):
@@ -120,8 +157,48 @@ def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> P
 def load_checkpoint(
     path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``."""
-    return torch.load(Path(path), map_location=map_location, weights_only=True)
+    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``.
+
+    The file is verified first: ``torch.save`` writes a zip archive whose members carry CRC-32
+    checksums, which ``torch.load`` does not check (flipped bytes in tensor data load
+    silently). Every member's checksum is verified, and any damaged, truncated, empty or
+    foreign file raises one :class:`CheckpointError` naming the file and, when it is intact,
+    the previous checkpoint (:func:`previous_checkpoint`) to fall back to.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        CheckpointError: the file is not an intact checkpoint.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    problem = _verify(path)
+    if problem is None:
+        try:
+            return torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as err:  # noqa: BLE001 - any failure means the file is unusable
+            problem = f"torch.load failed ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+    prev = previous_checkpoint(path)
+    hint = (
+        f"; the previous checkpoint {prev} is intact: move it over {path.name} to resume from it"
+        if prev.exists() and _verify(prev) is None
+        else ""
+    )
+    raise CheckpointError(f"checkpoint {path} is damaged: {problem}{hint}")
+
+
+def _verify(path: Path) -> str | None:
+    """``None`` for an intact checkpoint archive, else what is wrong with it."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()  # reads every member and checks its CRC-32
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, RuntimeError) as err:
+        return f"not a readable checkpoint archive ({type(err).__name__}: {err})"
+    if bad is not None:
+        return f"member {bad!r} fails its CRC-32 check"
+    return None
 
 
 def get_rng_states() -> dict[str, Any]:

@@ -1,0 +1,81 @@
+"""Resumes that are checked: a changed config is refused with the differing keys, a finished run
+is not retrained, and a damaged checkpoint gives one error line naming the file."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose, recipe  # noqa: F401
+
+SMALL = [
+    *TINY,
+    "env.tasks=[cartpole-balance]",
+    "logger.backend=none",
+    "algo=soc",
+    "checkpoint.interval_frames=50",  # two checkpoints: the first is kept as .prev
+]
+
+
+@pytest.fixture
+def finished_run(recipe, tmp_path):  # noqa: F811
+    run_dir = tmp_path / "run"
+    results = recipe.train(_compose([f"run_dir={run_dir}", *SMALL]), run_dir)
+    return run_dir, results
+
+
+def test_resuming_a_finished_run_says_so_and_rewrites_nothing(recipe, finished_run, capsys):  # noqa: F811
+    run_dir, results = finished_run
+    before = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
+    again = recipe.train(_compose([f"run_dir={run_dir}", "resume=true", *SMALL]), run_dir)
+    assert again == results
+    assert "already finished" in capsys.readouterr().out
+    after = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
+    assert after == before  # no file rewritten
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("algo=sac", "algo"),
+        ("model.num_options=3", "model.num_options"),
+        ("loss.gamma=0.9", "loss.gamma"),
+    ],
+)
+def test_resuming_with_another_config_is_refused_naming_the_keys(
+    recipe,  # noqa: F811
+    finished_run,
+    override,
+    key,
+):
+    run_dir, _ = finished_run
+    cfg = _compose([f"run_dir={run_dir}", "resume=true", *SMALL, override])
+    with pytest.raises(recipe.ConfigError, match=rf"config differs .* in {key}: "):
+        recipe.train(cfg, run_dir)
+
+
+def test_keys_that_cannot_change_a_result_may_change_on_resume(recipe, finished_run):  # noqa: F811
+    run_dir, results = finished_run
+    cfg = _compose([f"run_dir={run_dir}", "resume=true", *SMALL, "logger.backend=csv"])
+    assert recipe.train(cfg, run_dir) == results
+
+
+def test_a_damaged_checkpoint_on_resume_is_one_error_line_naming_it(finished_run):
+    run_dir, _ = finished_run
+    (run_dir / "results.json").unlink()
+    ckpt = run_dir / "checkpoint.pt"
+    data = bytearray(ckpt.read_bytes())
+    for i in range(len(data) // 2, len(data) // 2 + 64):
+        data[i] ^= 0xFF
+    ckpt.write_bytes(bytes(data))
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", "resume=true", *SMALL],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 1, out.stderr[-2000:]
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and f"checkpoint {ckpt} is damaged" in errors[0], out.stderr[-2000:]
+    assert "checkpoint.pt.prev is intact" in errors[0]
+    assert "Traceback" not in out.stderr
