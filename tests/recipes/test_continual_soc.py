@@ -54,17 +54,6 @@ def _compose(overrides: list[str]):
         return compose("continual_soc", overrides=overrides)
 
 
-@pytest.fixture(scope="module")
-def recipe():
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc
-
-        yield continual_soc
-    finally:
-        sys.path.remove(str(RECIPES))
-
-
 def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
     R = np.asarray(results["R"], dtype=float)
     assert R.shape == (num_tasks, num_tasks) and np.isfinite(R).all()

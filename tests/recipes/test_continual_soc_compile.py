@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.recipes.test_continual_soc_device import TINY, _compose, utils  # noqa: F401
+from tests.recipes.test_continual_soc_device import TINY, _compose
 
 
 @pytest.mark.parametrize(
@@ -24,7 +24,7 @@ from tests.recipes.test_continual_soc_device import TINY, _compose, utils  # noq
         ),
     ],
 )
-def test_bad_compile_config_is_refused(utils, overrides, match):  # noqa: F811
+def test_bad_compile_config_is_refused(utils, overrides, match):
     u, _ = utils
     with pytest.raises(u.ConfigError, match=match):
         u.validate_config(_compose([*TINY, *overrides]))
@@ -32,7 +32,7 @@ def test_bad_compile_config_is_refused(utils, overrides, match):  # noqa: F811
 
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
 @pytest.mark.parametrize("compiled", [False, True])
-def test_compile_key_reaches_the_updater(utils, algo, compiled):  # noqa: F811
+def test_compile_key_reaches_the_updater(utils, algo, compiled):
     u, updaters = utils
     cfg = _compose([f"algo={algo}", f"compile.compile={str(compiled).lower()}", *TINY])
     u.validate_config(cfg)

@@ -35,18 +35,6 @@ def _compose(overrides: list[str]):
         return compose("continual_soc", overrides=overrides)
 
 
-@pytest.fixture(scope="module")
-def utils():
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc_updaters
-        import continual_soc_utils
-
-        yield continual_soc_utils, continual_soc_updaters
-    finally:
-        sys.path.remove(str(RECIPES))
-
-
 def _off_device(named_tensors, device: torch.device) -> list[str]:
     return [f"{name}@{t.device}" for name, t in named_tensors if t.device != device]
 

@@ -13,11 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.recipes.test_continual_soc import SCRIPT, _compose
 from torchrl_options.envs import env_mode_names, make_hidden_mode_env
 from torchrl_options.wandb_offline import find_offline_runs, read_offline_history
-
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-SCRIPT = RECIPES / "continual_soc.py"
 
 TINY = [
     "env.frames_per_task=100",
@@ -50,24 +48,6 @@ CLI = {
         ["cartpole-balance_left", NAMED],
     ),
 }
-
-
-def _compose(overrides: list[str]):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose("continual_soc", overrides=overrides)
-
-
-@pytest.fixture(scope="module")
-def recipe():
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc
-
-        yield continual_soc
-    finally:
-        sys.path.remove(str(RECIPES))
 
 
 def _env_names(descriptions: list) -> list[str]:

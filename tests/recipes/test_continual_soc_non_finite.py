@@ -11,7 +11,7 @@ import pytest
 import torch
 from torchrl.envs import Transform
 
-from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose, recipe  # noqa: F401
+from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose
 
 
 class PoisonReward(Transform):
@@ -30,7 +30,7 @@ class PoisonReward(Transform):
 
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
 def test_non_finite_transitions_are_dropped_before_buffers_and_counted(
-    recipe,  # noqa: F811
+    recipe,
     tmp_path,
     monkeypatch,
     algo,

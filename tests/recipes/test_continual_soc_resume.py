@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose, recipe  # noqa: F401
+from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose
 
 SMALL = [
     *TINY,
@@ -20,13 +20,13 @@ SMALL = [
 
 
 @pytest.fixture
-def finished_run(recipe, tmp_path):  # noqa: F811
+def finished_run(recipe, tmp_path):
     run_dir = tmp_path / "run"
     results = recipe.train(_compose([f"run_dir={run_dir}", *SMALL]), run_dir)
     return run_dir, results
 
 
-def test_resuming_a_finished_run_says_so_and_rewrites_nothing(recipe, finished_run, capsys):  # noqa: F811
+def test_resuming_a_finished_run_says_so_and_rewrites_nothing(recipe, finished_run, capsys):
     run_dir, results = finished_run
     before = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
     again = recipe.train(_compose([f"run_dir={run_dir}", "resume=true", *SMALL]), run_dir)
@@ -45,7 +45,7 @@ def test_resuming_a_finished_run_says_so_and_rewrites_nothing(recipe, finished_r
     ],
 )
 def test_resuming_with_another_config_is_refused_naming_the_keys(
-    recipe,  # noqa: F811
+    recipe,
     finished_run,
     override,
     key,
@@ -56,7 +56,7 @@ def test_resuming_with_another_config_is_refused_naming_the_keys(
         recipe.train(cfg, run_dir)
 
 
-def test_keys_that_cannot_change_a_result_may_change_on_resume(recipe, finished_run):  # noqa: F811
+def test_keys_that_cannot_change_a_result_may_change_on_resume(recipe, finished_run):
     run_dir, results = finished_run
     cfg = _compose([f"run_dir={run_dir}", "resume=true", *SMALL, "logger.backend=csv"])
     assert recipe.train(cfg, run_dir) == results

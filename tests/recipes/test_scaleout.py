@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-SCRIPT = RECIPES / "continual_soc.py"
+from tests.recipes.test_continual_soc import SCRIPT, _compose
 
 RESULT_KEYS = {"R", "R_raw", "metrics", "algo", "seed", "tasks", "frames", "config", "curves"}
 
@@ -34,24 +33,6 @@ TINY = [
     "checkpoint.interval_frames=200",
     "exploration.annealing_frames=100",
 ]
-
-
-def _compose(overrides: list[str]):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose("continual_soc", overrides=overrides)
-
-
-@pytest.fixture(scope="module")
-def recipe():
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc
-
-        yield continual_soc
-    finally:
-        sys.path.remove(str(RECIPES))
 
 
 def _mode_per_batch(run_dir: Path) -> list[float]:
