@@ -240,11 +240,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         frames = state["frames"]
         flat, bad_keys = drop_non_finite(data.reshape(-1))  # never into a buffer or an update
         if bad_keys:
+            if not state.get("non_finite_transitions"):  # the first time only
+                log.warning("dropped transitions with non-finite values in %s", bad_keys)
             state["non_finite_transitions"] = state.get("non_finite_transitions", 0) + (
                 frames_in_batch - flat.shape[0]
             )
-            if state["non_finite_transitions"] == frames_in_batch - flat.shape[0]:
-                log.warning("dropped transitions with non-finite values in %s", bad_keys)
         if not uses_mer(cfg.algo) and flat.shape[0]:
             buffer.extend(flat)
         logs = []

@@ -12,10 +12,15 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["check_arguments", "flat_dot", "cosine", "UpdateLog"]
+__all__ = ["check_arguments", "flat_dot", "global_norm", "cosine", "UpdateLog"]
 
 _POSITIONS = ("first", "last", "random")
 _OBJECTIVES = ("reptile", "gradient_alignment")
+
+
+def global_norm(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """L2 norm of a list of tensors, as if concatenated: one foreach kernel, no Python loop."""
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(tensors)))
 
 
 def flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:

@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
-from torchrl_options.objectives._mer_utils import UpdateLog, check_arguments, flat_dot
+from torchrl_options.objectives._mer_utils import UpdateLog, check_arguments, flat_dot, global_norm
 from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
@@ -272,21 +272,18 @@ class MetaExperienceReplay:
         )
         return [torch.zeros_like(p) if g is None else g for p, g in zip(self.params, grads)]
 
-    def _clip(self, grads: list[torch.Tensor]) -> list[torch.Tensor]:
-        if self.max_grad_norm is None:
-            return grads
-        # one fused kernel per op over the parameter list (no Python loop over parameters)
-        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-        scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
-        return torch._foreach_mul(grads, scale)
-
     @torch.no_grad()
     def _sgd_step(self, grads: list[torch.Tensor], log: UpdateLog) -> None:
-        # a non-finite gradient is never applied: one NaN would reach every parameter
-        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        """One SGD step on ``grads``, clipped to ``max_grad_norm``; one norm serves both the
+        clipping and the check that a non-finite gradient is never applied (one NaN would
+        reach every parameter)."""
+        norm = global_norm(grads)
         if not torch.isfinite(norm):
             log.skipped_steps += 1
             return
+        if self.max_grad_norm is not None:
+            scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
+            grads = torch._foreach_mul(grads, scale)
         torch._foreach_add_(self.params, grads, alpha=-self.inner_lr)
 
     @torch.no_grad()
@@ -344,8 +341,7 @@ class MetaExperienceReplay:
                 self._interpolate(inner_start, self.within_batch_meta_lr)
         self._interpolate(start, self.across_batch_meta_lr)
         with torch.no_grad():
-            step = torch._foreach_sub(self.params, start)
-            step_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(step)))
+            step_norm = global_norm(torch._foreach_sub(self.params, start))
             if not torch.isfinite(step_norm):  # never keep non-finite parameters
                 torch._foreach_copy_(self.params, start)
                 log.update_skipped = True
@@ -376,7 +372,7 @@ class MetaExperienceReplay:
                     memory_grads = self._grads(self._loss(memory[0])[0])
             elif memory_grads is None:
                 memory_grads = grads  # the first memory batch of the sequence
-            self._sgd_step(self._clip(grads), log)
+            self._sgd_step(grads, log)
         if memory:
             with torch.no_grad():
                 log.add_alignment(current_grads, memory_grads)
@@ -387,7 +383,7 @@ class MetaExperienceReplay:
         current_total, current_out = self._loss(batch)
         log.add(current_out, current_total, True)
         if not memory:
-            self._sgd_step(self._clip(self._grads(current_total)), log)
+            self._sgd_step(self._grads(current_total), log)
             return
         # Double backward only when the dot product is differentiated (alignment_coef > 0).
         differentiate = self.alignment_coef > 0
@@ -404,7 +400,7 @@ class MetaExperienceReplay:
             with torch.no_grad():
                 log.add_alignment(current_grads, grads)
         log.alignment_dots.append(torch.stack(dots).mean())
-        self._sgd_step(self._clip(self._grads(objective)), log)
+        self._sgd_step(self._grads(objective), log)
 
     @torch.no_grad()
     def _outer_step(self, start: list[torch.Tensor]) -> None:

@@ -16,6 +16,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import TargetNetUpdater
 
+from torchrl_options.objectives._mer_utils import global_norm
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["UpdateStep", "compile_kwargs"]
@@ -140,15 +142,13 @@ class UpdateStep:
         out = self.loss_module(batch)
         total = sum(out.get(key) for key in out.keys() if str(key).startswith("loss_"))
         total.backward()
-        grads = [p.grad for p in self.params if p.grad is not None]
         if self.max_grad_norm is not None:
             grad_norm = torch.nn.utils.clip_grad_norm_(
                 self.params, self.max_grad_norm, foreach=True
             )
-        elif grads:
-            grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
         else:
-            grad_norm = torch.zeros((), device=total.device)
+            grads = [p.grad for p in self.params if p.grad is not None]
+            grad_norm = global_norm(grads) if grads else torch.zeros((), device=total.device)
         finite = torch.isfinite(total) & torch.isfinite(grad_norm)
         if finite:  # a non-finite loss or gradient is never applied (nor are the targets moved)
             self.optimizer.step()
