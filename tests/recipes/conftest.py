@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 from pathlib import Path
 
@@ -10,26 +11,29 @@ import pytest
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 
-@pytest.fixture(scope="module")
-def recipe():
-    """The ``continual_soc`` recipe module (its folder on ``sys.path`` while in use)."""
+def _from_recipes(*names: str):
+    """Imports ``names`` with the recipes folder on ``sys.path`` while the fixture is in use."""
     sys.path.insert(0, str(RECIPES))
     try:
-        import continual_soc
-
-        yield continual_soc
+        modules = tuple(importlib.import_module(name) for name in names)
+        yield modules[0] if len(modules) == 1 else modules
     finally:
         sys.path.remove(str(RECIPES))
+
+
+@pytest.fixture(scope="module")
+def recipe():
+    """The ``continual_soc`` recipe module."""
+    yield from _from_recipes("continual_soc")
 
 
 @pytest.fixture(scope="module")
 def utils():
     """The recipe's builders and updaters: ``(continual_soc_utils, continual_soc_updaters)``."""
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc_updaters
-        import continual_soc_utils
+    yield from _from_recipes("continual_soc_utils", "continual_soc_updaters")
 
-        yield continual_soc_utils, continual_soc_updaters
-    finally:
-        sys.path.remove(str(RECIPES))
+
+@pytest.fixture(scope="module")
+def io():
+    """The recipe's results and logging helpers, ``continual_soc_io``."""
+    yield from _from_recipes("continual_soc_io")

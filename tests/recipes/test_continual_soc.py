@@ -28,8 +28,8 @@ RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 SCRIPT = RECIPES / "continual_soc.py"
 
 TASKS = "[cartpole-balance,cartpole-swingup]"
-TINY = [
-    f"env.tasks={TASKS}",
+# a tiny budget for any task list; TINY adds the default two tasks
+TINY_BUDGET = [
     "env.frames_per_task=100",
     "env.max_episode_steps=25",
     "collector.frames_per_batch=50",
@@ -45,6 +45,7 @@ TINY = [
     "checkpoint.interval_frames=100",
     "exploration.annealing_frames=100",
 ]
+TINY = [f"env.tasks={TASKS}", *TINY_BUDGET]
 
 
 def _compose(overrides: list[str]):

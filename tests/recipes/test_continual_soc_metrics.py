@@ -4,24 +4,9 @@ World) and backward transfer (GEM), each named for its definition. No training: 
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-
-
-@pytest.fixture(scope="module")
-def io():
-    sys.path.insert(0, str(RECIPES))
-    try:
-        import continual_soc_io
-
-        yield continual_soc_io
-    finally:
-        sys.path.remove(str(RECIPES))
 
 
 def _results(io, evaluations, tasks):

@@ -13,26 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from tests.recipes.test_continual_soc import SCRIPT, _compose
+from tests.recipes.test_continual_soc import SCRIPT, TINY_BUDGET, _compose
 from torchrl_options.envs import env_mode_names, make_hidden_mode_env
 from torchrl_options.wandb_offline import find_offline_runs, read_offline_history
 
-TINY = [
-    "env.frames_per_task=100",
-    "env.max_episode_steps=25",
-    "collector.frames_per_batch=50",
-    "optim.updates_per_batch=2",
-    "optim.init_random_frames=50",
-    "optim.batch_size=32",
-    "model.hidden=32",
-    "model.num_experts=4",
-    "model.expert_hidden=16",
-    "mer.memory_size=1000",
-    "eval.interval_frames=50",
-    "eval.episodes=1",
-    "checkpoint.interval_frames=100",
-    "exploration.annealing_frames=100",
-]
+TINY = TINY_BUDGET  # the tasks are what these tests vary
 
 PHYSICS = {"base": "cartpole-balance", "gravity": [0, 0, -4.9]}
 NAMED = {"base": "cartpole-swingup", "name": "swingup-heavy", "body_mass_scale": 2.0}

@@ -16,23 +16,12 @@ import numpy as np
 import pytest
 
 from tests.recipes.test_continual_soc import SCRIPT, _compose
+from tests.recipes.test_continual_soc import TINY as RECIPE_TINY
 
 RESULT_KEYS = {"R", "R_raw", "metrics", "algo", "seed", "tasks", "frames", "config", "curves"}
 
-TINY = [
-    "env.tasks=[cartpole-balance,cartpole-swingup]",
-    "env.frames_per_task=100",
-    "env.max_episode_steps=25",
-    "collector.frames_per_batch=50",
-    "optim.updates_per_batch=2",
-    "optim.init_random_frames=50",
-    "optim.batch_size=32",
-    "model.hidden=32",
-    "eval.interval_frames=100",
-    "eval.episodes=1",
-    "checkpoint.interval_frames=200",
-    "exploration.annealing_frames=100",
-]
+# the recipe tests' tiny budget, evaluated and checkpointed less often (process start-up dominates)
+TINY = [*RECIPE_TINY, "eval.interval_frames=100", "checkpoint.interval_frames=200"]
 
 
 def _mode_per_batch(run_dir: Path) -> list[float]:
