@@ -79,16 +79,11 @@ BAD_ENV_ARGUMENTS = [
 
 
 @pytest.mark.parametrize("kwargs, match", BAD_ENV_ARGUMENTS)
-@pytest.mark.parametrize("build", ["make_hidden_mode_env", "HiddenModeDMControlEnv"])
-def test_bad_frame_skip_or_time_limit_is_refused_at_construction(build, kwargs, match):
-    from torchrl_options.envs import HiddenModeDMControlEnv
-
-    make = {
-        "make_hidden_mode_env": make_hidden_mode_env,
-        "HiddenModeDMControlEnv": HiddenModeDMControlEnv,
-    }
+@pytest.mark.parametrize("num_workers", [1, 2])
+def test_bad_frame_skip_or_time_limit_is_refused_at_construction(num_workers, kwargs, match):
+    # refused in the calling process, before any (parallel) worker is started
     with pytest.raises(ValueError, match=match):
-        make[build](MODES[:1], **kwargs)
+        make_hidden_mode_env(MODES[:1], num_workers=num_workers, **kwargs)
 
 
 @pytest.mark.parametrize("frame_skip", [0, -1])

@@ -1,31 +1,34 @@
-"""Hidden-mode dm_control environments, mode switching, continual schedules, evaluation."""
+"""Hidden modes over dm_control as a TorchRL transform, mode chains, continual schedules, evaluation."""
 
 from torchrl_options.envs.access import (
     env_fixed_mode,
     env_mode_names,
+    find_mode_transform,
     load_mode_state_dict,
     mode_state_dict,
     unwrap_env,
 )
 from torchrl_options.envs.builders import make_dm_control_env, make_hidden_mode_env
 from torchrl_options.envs.evaluate import episode_returns, eval_mode, evaluate_modes
-from torchrl_options.envs.hidden_mode import MODE_ONE_HOT_KEY, HiddenModeDMControlEnv
+from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
 from torchrl_options.envs.mode_chain import ModeChain, check_prior, check_transition_matrix
 from torchrl_options.envs.modes import Mode, available_tasks, parse_mode, parse_modes
 from torchrl_options.envs.physics import ModelDefaults, PhysicsChange
 from torchrl_options.envs.reward_modes import REWARD_MODES, RewardMode
 from torchrl_options.envs.schedule import ContinualSchedule
+from torchrl_options.envs.task_switch import TaskSwitch
 
 __all__ = [
     "MODE_ONE_HOT_KEY",
     "REWARD_MODES",
     "ContinualSchedule",
-    "HiddenModeDMControlEnv",
+    "HiddenModeTransform",
     "Mode",
     "ModeChain",
     "ModelDefaults",
     "PhysicsChange",
     "RewardMode",
+    "TaskSwitch",
     "available_tasks",
     "check_prior",
     "check_transition_matrix",
@@ -34,6 +37,7 @@ __all__ = [
     "episode_returns",
     "eval_mode",
     "evaluate_modes",
+    "find_mode_transform",
     "load_mode_state_dict",
     "make_dm_control_env",
     "make_hidden_mode_env",

@@ -1,10 +1,11 @@
-"""Reach the hidden-mode env(s) under ``TransformedEnv`` and ``SerialEnv``/``ParallelEnv``.
+"""Reach the hidden-mode transform(s) of an env under ``TransformedEnv`` and ``SerialEnv``/``ParallelEnv``.
 
-``TransformedEnv.state_dict()`` only holds its transforms' state, so the switching state
-(current mode, generator, schedule frames) of the wrapped
-:class:`~torchrl_options.envs.HiddenModeDMControlEnv` workers is saved and restored with
-:func:`mode_state_dict` / :func:`load_mode_state_dict`, which unwrap the transforms and use
-the batched env's own per-worker ``state_dict`` (``{"worker0": ..., ...}``).
+A :class:`~torchrl_options.envs.HiddenModeTransform` lives next to the ``DMControlEnv`` it
+drives: in the env's own transforms, or in each worker of a batched env. These helpers find it
+(:func:`find_mode_transform`), read the mode names and the fixed mode, and save / restore the
+switching state of every worker (current mode, generator, schedule frames) for a checkpoint
+(:func:`mode_state_dict` / :func:`load_mode_state_dict`; batched envs give
+``{"worker0": ..., ...}``).
 
 Examples:
     >>> from torchrl_options.envs import make_hidden_mode_env
@@ -20,10 +21,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, Transform, TransformedEnv
+
+from torchrl_options.envs.hidden_mode_transform import HiddenModeTransform
 
 __all__ = [
     "unwrap_env",
+    "find_mode_transform",
     "env_mode_names",
     "env_fixed_mode",
     "mode_state_dict",
@@ -32,10 +36,40 @@ __all__ = [
 
 
 def unwrap_env(env: EnvBase) -> EnvBase:
-    """The env under every ``TransformedEnv`` layer (a hidden-mode env or a batched env)."""
+    """The env under every ``TransformedEnv`` layer (a ``DMControlEnv`` or a batched env).
+
+    The dm_control environment a hidden-mode ``DMControlEnv`` steps is ``unwrap_env(env)._env``
+    (its ``physics`` is the active mode's, e.g. for rendering).
+    """
     while isinstance(env, TransformedEnv):
         env = env.base_env
     return env
+
+
+def _search(transform: Transform) -> HiddenModeTransform | None:
+    if isinstance(transform, HiddenModeTransform):
+        return transform
+    if isinstance(transform, Compose):
+        for child in transform.transforms:
+            found = _search(child)
+            if found is not None:
+                return found
+    return None
+
+
+def find_mode_transform(env: EnvBase) -> HiddenModeTransform:
+    """The :class:`HiddenModeTransform` of a non-batched env (in any ``TransformedEnv`` layer).
+
+    Raises:
+        TypeError: if the env has none (for a batched env, ask one of its workers).
+    """
+    layer = env
+    while isinstance(layer, TransformedEnv):
+        found = _search(layer.transform)
+        if found is not None:
+            return found
+        layer = layer.base_env
+    raise TypeError(f"{type(layer).__name__} has no HiddenModeTransform (not a hidden-mode env).")
 
 
 def _started(base: EnvBase) -> EnvBase:
@@ -48,41 +82,52 @@ def env_mode_names(env: EnvBase) -> list[str]:
     """Mode names of a (possibly transformed / batched) hidden-mode env."""
     base = _started(unwrap_env(env))
     if isinstance(base, SerialEnv):
-        return unwrap_env(base._envs[0]).mode_names
+        return find_mode_transform(base._envs[0]).mode_names
     if isinstance(base, ParallelEnv):
         return base.get_mode_names()[0]
-    if not hasattr(type(base), "mode_names"):
-        raise TypeError(f"{type(base).__name__} is not a hidden-mode env (no mode_names).")
-    return base.mode_names
+    return find_mode_transform(env).mode_names
 
 
 def env_fixed_mode(env: EnvBase) -> int | None:
     """Fixed mode of the env (of its first worker when batched)."""
     base = _started(unwrap_env(env))
     if isinstance(base, SerialEnv):
-        return unwrap_env(base._envs[0]).fixed_mode
+        return find_mode_transform(base._envs[0]).fixed_mode
     if isinstance(base, ParallelEnv):
         return base.get_fixed_mode()[0]
-    return base.fixed_mode
+    return find_mode_transform(env).fixed_mode
 
 
 def mode_state_dict(env: EnvBase) -> dict[str, Any]:
-    """Switching state of every hidden-mode worker, for a checkpoint."""
-    return dict(_started(unwrap_env(env)).state_dict())
+    """Switching state of the env's hidden-mode transform, ``{"worker<i>": ...}`` when batched."""
+    base = _started(unwrap_env(env))
+    if isinstance(base, SerialEnv):
+        return {
+            f"worker{i}": find_mode_transform(worker).get_mode_state()
+            for i, worker in enumerate(base._envs)
+        }
+    if isinstance(base, ParallelEnv):
+        return {f"worker{i}": state for i, state in enumerate(base.get_mode_state())}
+    return find_mode_transform(env).get_mode_state()
 
 
 def load_mode_state_dict(env: EnvBase, state: dict[str, Any]) -> None:
     """Restores :func:`mode_state_dict` (same modes, schedule and number of workers)."""
     base = _started(unwrap_env(env))
-    if not isinstance(base, ParallelEnv):
-        base.load_state_dict(state)
+    if not isinstance(base, (SerialEnv, ParallelEnv)):
+        find_mode_transform(env).set_mode_state(state)
+        return
+    if len(state) != base.num_workers:
+        raise ValueError(f"state has {len(state)} workers, the env has {base.num_workers}.")
+    if isinstance(base, SerialEnv):
+        for index, worker in enumerate(base._envs):
+            find_mode_transform(worker).set_mode_state(state[f"worker{index}"])
         return
     # TorchRL 0.14.1's ParallelEnv.load_state_dict leaves the worker's shared-memory "done"
     # flag set, so the next reset returns before the worker wrote its output (stale data).
-    # The generic method-call path of the worker pipe is a plain request/reply: use it,
-    # one worker at a time, with that worker's own state.
-    if len(state) != base.num_workers:
-        raise ValueError(f"state has {len(state)} workers, the env has {base.num_workers}.")
+    # The generic method-call path of the worker pipe is a plain request/reply: use it, one
+    # worker at a time, with that worker's own state (set_mode_state reaches the transform
+    # through the worker env's attribute forwarding, see TaskSwitch).
     for index, channel in enumerate(base.parent_channels):
-        channel.send(("set_extra_state", ((state[f"worker{index}"]["_extra_state"],), {})))
+        channel.send(("set_mode_state", ((state[f"worker{index}"],), {})))
         channel.recv()

@@ -13,6 +13,7 @@ import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -23,21 +24,36 @@ from torchrl.envs import (
     ParallelEnv,
     SerialEnv,
     StepCounter,
+    Transform,
     TransformedEnv,
 )
 
-from torchrl_options.envs.hidden_mode import (
-    MODE_ONE_HOT_KEY,
-    HiddenModeDMControlEnv,
-    check_time_limit,
-)
-from torchrl_options.envs.modes import Mode, available_tasks
+from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
+from torchrl_options.envs.modes import Mode, available_tasks, parse_modes
 from torchrl_options.envs.schedule import ContinualSchedule
 from torchrl_options.modules._specs import check_positive_int
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["make_hidden_mode_env", "make_dm_control_env"]
+__all__ = ["make_hidden_mode_env", "make_dm_control_env", "check_time_limit"]
+
+
+def check_time_limit(time_limit: Any) -> float | None:
+    """Returns ``time_limit`` (``None`` or a float > 0, ``inf`` allowed), else raises naming it:
+    dm_control ends an episode once its time reaches the limit, so a limit <= 0 would end
+    every episode after one step."""
+    if time_limit is None:
+        return None
+    if isinstance(time_limit, bool) or not isinstance(time_limit, int | float | np.number):
+        valid = False
+    else:
+        valid = float(time_limit) > 0  # NaN fails too
+    if not valid:
+        raise ValueError(
+            "time_limit must be None or a float > 0 (seconds of simulated time; inf for no "
+            f"limit), got {time_limit!r}."
+        )
+    return float(time_limit)
 
 
 def _batch(create_env: Any, num_workers: int, serial: bool) -> EnvBase:
@@ -50,27 +66,41 @@ def _batch(create_env: Any, num_workers: int, serial: bool) -> EnvBase:
 
 
 def _standard_transforms(
-    base_env: EnvBase,
-    excluded_keys: Sequence[str],
-    extra_keys: Sequence[str],
-    observation_key: str,
-    max_episode_steps: int | None,
-) -> TransformedEnv:
-    # dm_control keys sorted (TorchRL's CatTensors default order), the oracle one-hot last.
-    obs_keys = sorted(
-        key
-        for key in base_env.observation_spec.keys()
-        if key not in excluded_keys and key not in extra_keys
-    )
-    transforms = [
-        CatTensors(
-            in_keys=[*obs_keys, *extra_keys], out_key=observation_key, del_keys=True, sort=False
-        ),
+    obs_keys: Sequence[str], observation_key: str, max_episode_steps: int | None
+) -> list[Transform]:
+    # obs_keys: dm_control keys sorted (TorchRL's CatTensors default order), the oracle one-hot last.
+    return [
+        CatTensors(in_keys=list(obs_keys), out_key=observation_key, del_keys=True, sort=False),
         DoubleToFloat(),
         InitTracker(),
         StepCounter(max_steps=max_episode_steps),
     ]
-    return TransformedEnv(base_env, Compose(*transforms))
+
+
+def _dm_control_keys(env: EnvBase) -> list[str]:
+    return sorted(env.observation_spec.keys())
+
+
+def _hidden_mode_worker(
+    modes: Sequence[Mode],
+    transform_kwargs: dict[str, Any],
+    frame_skip: int,
+    time_limit: float | None,
+    device: Any,
+    standard: dict[str, Any] | None = None,
+) -> TransformedEnv:
+    """``TransformedEnv(DMControlEnv(<first mode's task>), HiddenModeTransform(modes))``, the
+    standard transforms appended when ``standard`` is given (single-env builds: one layer)."""
+    task_kwargs = {} if time_limit is None else {"time_limit": time_limit}
+    base = DMControlEnv(
+        modes[0].domain, modes[0].task, frame_skip=frame_skip, device=device, **task_kwargs
+    )
+    transforms: list[Transform] = [HiddenModeTransform(modes, **transform_kwargs)]
+    if standard is not None:
+        extra = [MODE_ONE_HOT_KEY] if transform_kwargs["observable_mode"] else []
+        obs_keys = [*_dm_control_keys(base), *extra]
+        transforms += _standard_transforms(obs_keys, **standard)
+    return TransformedEnv(base, Compose(*transforms))
 
 
 def make_hidden_mode_env(
@@ -92,20 +122,28 @@ def make_hidden_mode_env(
     observation_key: str = "observation",
     device: Any = None,
 ) -> TransformedEnv:
-    """Builds a hidden-mode dm_control env with the package's standard transforms.
+    """Builds a hidden-mode dm_control env: ``DMControlEnv`` + :class:`HiddenModeTransform` +
+    the package's standard transforms.
+
+    One env is ``TransformedEnv(DMControlEnv(<first mode's task>), Compose(HiddenModeTransform,
+    CatTensors, DoubleToFloat, InitTracker, StepCounter))``; with ``num_workers > 1`` each worker
+    of the ``ParallelEnv`` / ``SerialEnv`` is ``TransformedEnv(DMControlEnv, HiddenModeTransform)``
+    and the standard transforms wrap the batched env.
 
     Args:
         modes: mode descriptions (``"cartpole-balance"``, ``"walker-walk_backward"``, dicts
-            for physics modes, see :func:`~torchrl_options.envs.parse_mode`).
+            for physics modes, see :func:`~torchrl_options.envs.parse_mode`), of one domain.
 
     Keyword Args:
         transition_matrix, prior, switch_at_reset, step_switch_prob, observable_mode,
-            mode_key, time_limit: see :class:`~torchrl_options.envs.HiddenModeDMControlEnv`.
+            mode_key: see :class:`~torchrl_options.envs.HiddenModeTransform`.
         schedule (ContinualSchedule or list of (mode, frames), optional): continual stages,
             in frames *of the returned env* (all workers together): with ``num_workers=n``
             each worker gets ``frames / n`` per stage (must divide exactly).
         max_episode_steps (int, optional): truncation by ``StepCounter`` (agent steps).
         frame_skip (int): action repeat inside the env, >= 1. Defaults to 1.
+        time_limit (float, optional): dm_control episode time limit in seconds, > 0 (``inf``:
+            none), for every task. Defaults to each task's own limit.
         num_workers (int): > 1 gives a ``ParallelEnv`` (``SerialEnv`` with ``serial=True``)
             of independent, distinctly seeded workers. Defaults to 1.
         seed (int, optional): ``env.set_seed(seed)`` (workers get seed, seed', ...).
@@ -115,8 +153,8 @@ def make_hidden_mode_env(
     Returns:
         a :class:`~torchrl.envs.TransformedEnv`; ``env.fix_mode(m)`` (dispatched to every
         worker) fixes a mode for evaluation; :func:`~torchrl_options.envs.mode_state_dict` /
-        :func:`~torchrl_options.envs.load_mode_state_dict` checkpoint the switching state
-        (``TransformedEnv.state_dict()`` holds only the transforms').
+        :func:`~torchrl_options.envs.load_mode_state_dict` checkpoint the switching state of
+        every worker.
 
     Examples:
         >>> env = make_hidden_mode_env(
@@ -130,28 +168,33 @@ def make_hidden_mode_env(
     # checked here, not only in each worker: a ParallelEnv would fail at its first step
     check_positive_int("frame_skip", frame_skip)
     check_time_limit(time_limit)
+    modes = parse_modes(modes)
     if schedule is not None and not isinstance(schedule, ContinualSchedule):
         schedule = ContinualSchedule(schedule)
     if schedule is not None and num_workers > 1:
         schedule = schedule.split(num_workers)
+    transform_kwargs = {
+        "transition_matrix": transition_matrix,
+        "prior": prior,
+        "switch_at_reset": switch_at_reset,
+        "step_switch_prob": step_switch_prob,
+        "schedule": schedule,
+        "observable_mode": observable_mode,
+        "mode_key": mode_key,
+    }
+    HiddenModeTransform(modes, **transform_kwargs)  # argument errors here, not in a worker
     create_env = functools.partial(
-        HiddenModeDMControlEnv,
-        list(modes),
-        transition_matrix=transition_matrix,
-        prior=prior,
-        switch_at_reset=switch_at_reset,
-        step_switch_prob=step_switch_prob,
-        schedule=schedule,
-        observable_mode=observable_mode,
-        mode_key=mode_key,
-        time_limit=time_limit,
-        frame_skip=frame_skip,
-        device=device,
+        _hidden_mode_worker, modes, transform_kwargs, frame_skip, time_limit, device
     )
-    base_env = _batch(create_env, num_workers, serial)
-    extra = [MODE_ONE_HOT_KEY] if observable_mode else []
-    hidden = [] if mode_key is None else [mode_key]
-    env = _standard_transforms(base_env, hidden, extra, observation_key, max_episode_steps)
+    standard = {"observation_key": observation_key, "max_episode_steps": max_episode_steps}
+    if num_workers == 1:
+        env = create_env(standard=standard)
+    else:
+        base_env = _batch(create_env, num_workers, serial)
+        hidden = {mode_key, MODE_ONE_HOT_KEY}
+        obs_keys = [k for k in _dm_control_keys(base_env) if k not in hidden]
+        obs_keys += [MODE_ONE_HOT_KEY] if observable_mode else []
+        env = TransformedEnv(base_env, Compose(*_standard_transforms(obs_keys, **standard)))
     if seed is not None:
         env.set_seed(seed)
     return env
@@ -186,9 +229,11 @@ def make_dm_control_env(
     if task not in tasks[domain]:
         raise ValueError(f"Unknown task {task!r} for {domain!r}. Accepted: {tasks[domain]}.")
     create_env = functools.partial(DMControlEnv, domain, task, frame_skip=frame_skip, device=device)
-    env = _standard_transforms(
-        _batch(create_env, num_workers, serial), [], [], observation_key, max_episode_steps
+    base_env = _batch(create_env, num_workers, serial)
+    transforms = _standard_transforms(
+        _dm_control_keys(base_env), observation_key, max_episode_steps
     )
+    env = TransformedEnv(base_env, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -2,7 +2,7 @@
 
 Paper §2 (HM-MDP, Choi & Zhang 1999): the mode transition function ``X`` moves mode ``m`` to
 ``n`` with probability ``x_mn``; the prior gives the first mode. :class:`ModeChain` is the
-switching logic only (no environment); :class:`~torchrl_options.envs.HiddenModeDMControlEnv`
+switching logic only (no environment); :class:`~torchrl_options.envs.HiddenModeTransform`
 calls it at every reset and step, so tests of this class test the env's code path.
 """
 

@@ -2,7 +2,7 @@
 
 Paper §4.2 / DESIGN.md §1: tasks arrive one after another, each seen once for a number of
 frames, and are never revisited in training. :class:`ContinualSchedule` counts frames and
-says which stage (task) is active; :class:`~torchrl_options.envs.HiddenModeDMControlEnv`
+says which stage (task) is active; :class:`~torchrl_options.envs.HiddenModeTransform`
 advances it by one frame per step and ends the episode (``truncated``) at each boundary.
 """
 

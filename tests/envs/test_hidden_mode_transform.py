@@ -1,13 +1,14 @@
-"""Tests of HiddenModeDMControlEnv on real dm_control physics (cartpole: cheap episodes)."""
+"""Tests of HiddenModeTransform appended to a stock DMControlEnv, on real dm_control physics
+(cartpole: cheap episodes)."""
 
 import numpy as np
 import pytest
 import torch
 from dm_control import suite
-from torchrl.envs import DMControlEnv
+from torchrl.envs import DMControlEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_options.envs import ContinualSchedule, HiddenModeDMControlEnv, ModelDefaults
+from torchrl_options.envs import ContinualSchedule, HiddenModeTransform, ModelDefaults, parse_mode
 
 BALANCE = "cartpole-balance"
 HEAVY = {
@@ -18,6 +19,23 @@ HEAVY = {
 }
 LOW_G = {"base": "cartpole-balance", "gravity": [0.0, 0.0, -2.0], "name": "low-g"}
 ACTIONS = torch.linspace(-1, 1, 15).unsqueeze(-1).double()
+
+
+def hidden_mode_env(modes, *, seed=None, frame_skip=1, **kwargs):
+    """TransformedEnv(DMControlEnv(<first mode's task>), HiddenModeTransform(modes)), seeded."""
+    first = parse_mode(modes[0])
+    env = TransformedEnv(
+        DMControlEnv(first.domain, first.task, frame_skip=frame_skip),
+        HiddenModeTransform(modes, **kwargs),
+    )
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _model(env):
+    """The MuJoCo model the base env steps now (the active task's)."""
+    return env.base_env._env.physics.model
 
 
 def _run(env, mode, seed=5, actions=ACTIONS):
@@ -51,7 +69,7 @@ def _run(env, mode, seed=5, actions=ACTIONS):
     ids=["task", "physics", "reward", "step-switching", "observable", "walker"],
 )
 def test_check_env_specs_passes_for_each_mode_kind(modes, kwargs):
-    env = HiddenModeDMControlEnv(modes, seed=0, **kwargs)
+    env = hidden_mode_env(modes, seed=0, **kwargs)
     check_env_specs(env)
     td = env.rollout(4)
     assert td["mode"].dtype == torch.int64 and td["mode"].shape == (4,)
@@ -59,7 +77,7 @@ def test_check_env_specs_passes_for_each_mode_kind(modes, kwargs):
 
 
 def test_physics_mode_changes_dynamics_and_is_undone_when_left():
-    env = HiddenModeDMControlEnv([BALANCE, HEAVY, LOW_G], seed=0)
+    env = hidden_mode_env([BALANCE, HEAVY, LOW_G], seed=0)
     default_positions, _ = _run(env, BALANCE)
     for mode in ("heavy", "low-g"):
         positions, _ = _run(env, mode)
@@ -68,13 +86,13 @@ def test_physics_mode_changes_dynamics_and_is_undone_when_left():
     again, _ = _run(env, BALANCE)
     assert torch.equal(again, default_positions)  # bit-exact: the defaults were written back
     fresh = suite.load("cartpole", "balance").physics.model
-    model = env._env.physics.model
+    model = _model(env)
     for name in ModelDefaults._FIELDS:
         np.testing.assert_array_equal(getattr(model, name), getattr(fresh, name), err_msg=name)
 
 
 def test_reward_mode_changes_rewards_but_not_dynamics():
-    env = HiddenModeDMControlEnv([BALANCE, "cartpole-balance_left"], seed=0)
+    env = hidden_mode_env([BALANCE, "cartpole-balance_left"], seed=0)
     positions, rewards = _run(env, BALANCE)
     positions_left, rewards_left = _run(env, "cartpole-balance_left")
     assert torch.equal(positions, positions_left)
@@ -84,7 +102,7 @@ def test_reward_mode_changes_rewards_but_not_dynamics():
 
 
 def test_task_mode_changes_the_task():
-    env = HiddenModeDMControlEnv([BALANCE, "cartpole-swingup"], seed=0)
+    env = hidden_mode_env([BALANCE, "cartpole-swingup"], seed=0)
     balance, balance_rewards = _run(env, BALANCE)
     swingup, swingup_rewards = _run(env, "cartpole-swingup")
     # position = (cart x, cos, sin) of the pole: balance starts upright, swingup hanging down.
@@ -92,29 +110,27 @@ def test_task_mode_changes_the_task():
     assert balance_rewards.mean() > 0.5 > swingup_rewards.mean()
 
 
-def test_modes_with_different_observation_or_action_specs_raise():
+def test_modes_with_different_specs_or_of_different_domains_raise():
     with pytest.raises(ValueError, match="share observation and action specs.*cartpole-two_poles"):
-        HiddenModeDMControlEnv([BALANCE, "cartpole-two_poles"])
-    with pytest.raises(ValueError, match="share observation and action specs"):
-        HiddenModeDMControlEnv(["walker-walk", "hopper-hop"])
+        hidden_mode_env([BALANCE, "cartpole-two_poles"])
+    with pytest.raises(ValueError, match=r"one dm_control domain .*\['hopper', 'walker'\]"):
+        hidden_mode_env(["walker-walk", "hopper-hop"])
 
 
 def test_step_switching_across_tasks_and_schedule_with_chain_arguments_raise():
     with pytest.raises(ValueError, match="only physics and reward modes of one dm_control task"):
-        HiddenModeDMControlEnv([BALANCE, "cartpole-swingup"], step_switch_prob=0.1)
+        hidden_mode_env([BALANCE, "cartpole-swingup"], step_switch_prob=0.1)
     with pytest.raises(ValueError, match="do not also pass"):
-        HiddenModeDMControlEnv(
-            [BALANCE, LOW_G], schedule=ContinualSchedule([(0, 5)]), prior=[1.0, 0.0]
-        )
+        hidden_mode_env([BALANCE, LOW_G], schedule=ContinualSchedule([(0, 5)]), prior=[1.0, 0.0])
     with pytest.raises(ValueError, match="not one of the env's modes"):
-        HiddenModeDMControlEnv([BALANCE, LOW_G], schedule=ContinualSchedule([("nope", 5)]))
+        hidden_mode_env([BALANCE, LOW_G], schedule=ContinualSchedule([("nope", 5)]))
     with pytest.raises(ValueError, match="transition_matrix must be square"):
-        HiddenModeDMControlEnv([BALANCE, LOW_G], transition_matrix=[[1.0, 0.0]])
+        hidden_mode_env([BALANCE, LOW_G], transition_matrix=[[1.0, 0.0]])
 
 
 def test_reset_transitions_of_the_real_env_match_transition_matrix():
     X = np.array([[0.1, 0.6, 0.3], [0.5, 0.0, 0.5], [0.3, 0.3, 0.4]])
-    env = HiddenModeDMControlEnv([BALANCE, HEAVY, LOW_G], transition_matrix=X, seed=1)
+    env = hidden_mode_env([BALANCE, HEAVY, LOW_G], transition_matrix=X, seed=1)
     modes = np.array([int(env.reset()["mode"]) for _ in range(1500)])
     counts = np.zeros((3, 3))
     np.add.at(counts, (modes[:-1], modes[1:]), 1)
@@ -125,12 +141,12 @@ def test_reset_transitions_of_the_real_env_match_transition_matrix():
     for _ in range(5):
         mode = int(env.reset()["mode"])
         expected = -2.0 if mode == 2 else -9.81
-        assert env._env.physics.model.opt.gravity[2] == pytest.approx(expected)
+        assert _model(env).opt.gravity[2] == pytest.approx(expected)
 
 
 def test_per_step_switching_applies_the_new_physics_mid_episode():
     cycle = [[0, 1, 0], [0, 0, 1], [1, 0, 0]]
-    env = HiddenModeDMControlEnv(
+    env = hidden_mode_env(
         [BALANCE, HEAVY, LOW_G],
         transition_matrix=cycle,
         prior=[1, 0, 0],
@@ -141,12 +157,12 @@ def test_per_step_switching_applies_the_new_physics_mid_episode():
     td = env.rollout(6)
     assert td["mode"].tolist() == [0, 1, 2, 0, 1, 2]
     assert td["next", "mode"].tolist() == [1, 2, 0, 1, 2, 0]
-    assert env.current_mode == 0 and env._env.physics.model.actuator_gear[0, 0] == 10.0
+    assert env.current_mode == 0 and _model(env).actuator_gear[0, 0] == 10.0
 
 
 def test_schedule_switches_at_the_given_frames_in_order_once_with_truncation():
     schedule = ContinualSchedule([("cartpole-balance", 7), ("cartpole-swingup", 5), (2, 4)])
-    env = HiddenModeDMControlEnv(
+    env = hidden_mode_env(
         [BALANCE, "cartpole-swingup", "cartpole-balance_sparse"], schedule=schedule, seed=0
     )
     td = env.rollout(20, break_when_any_done=False)
@@ -157,9 +173,7 @@ def test_schedule_switches_at_the_given_frames_in_order_once_with_truncation():
 
 
 def test_fixed_mode_pauses_the_schedule_and_the_chain():
-    env = HiddenModeDMControlEnv(
-        [BALANCE, LOW_G], schedule=ContinualSchedule([(0, 3), (1, 3)]), seed=0
-    )
+    env = hidden_mode_env([BALANCE, LOW_G], schedule=ContinualSchedule([(0, 3), (1, 3)]), seed=0)
     env.rollout(2)
     env.fix_mode("low-g")
     assert env.rollout(10)["mode"].eq(1).all()
@@ -172,7 +186,7 @@ def test_fixed_mode_pauses_the_schedule_and_the_chain():
 
 def test_state_dict_resumes_switching_exactly():
     def make():
-        return HiddenModeDMControlEnv(
+        return hidden_mode_env(
             [BALANCE, HEAVY, LOW_G], step_switch_prob=0.3, switch_at_reset=True, seed=3
         )
 
@@ -188,7 +202,7 @@ def test_state_dict_resumes_switching_exactly():
 
 def test_same_seed_reproduces_and_other_seed_changes_the_mode_sequence():
     def modes(seed):
-        env = HiddenModeDMControlEnv([BALANCE, HEAVY, LOW_G], seed=seed)
+        env = hidden_mode_env([BALANCE, HEAVY, LOW_G], seed=seed)
         return [int(env.reset()["mode"]) for _ in range(30)]
 
     assert modes(0) == modes(0)
@@ -197,10 +211,10 @@ def test_same_seed_reproduces_and_other_seed_changes_the_mode_sequence():
 
 def test_single_default_mode_steps_exactly_like_bare_dmcontrolenv_with_frame_skip():
     bare = DMControlEnv("cartpole", "balance", frame_skip=3)
-    env = HiddenModeDMControlEnv([BALANCE, LOW_G], frame_skip=3, seed=0)
+    env = hidden_mode_env([BALANCE, LOW_G], frame_skip=3, seed=0)
     env.fix_mode(BALANCE)
     td_bare, td_env = bare.reset(), env.reset()
-    env._env.physics.set_state(bare._env.physics.get_state())  # same initial state
+    env.base_env._env.physics.set_state(bare._env.physics.get_state())  # same initial state
     for action in ACTIONS[:6]:
         td_bare["action"], td_env["action"] = action, action.clone()
         td_bare, td_env = bare.step(td_bare), env.step(td_env)
@@ -210,11 +224,11 @@ def test_single_default_mode_steps_exactly_like_bare_dmcontrolenv_with_frame_ski
 
 
 def test_mode_key_none_writes_no_mode_but_still_switches():
-    env = HiddenModeDMControlEnv(
+    env = hidden_mode_env(
         [BALANCE, LOW_G], transition_matrix=[[0, 1], [1, 0]], prior=[1, 0], mode_key=None, seed=0
     )
     check_env_specs(env)
     env.set_seed(0)  # restart the chain: the next reset uses the prior again
     assert "mode" not in env.reset().keys() and env.current_mode == 0
     env.reset()
-    assert env.current_mode == 1 and env._env.physics.model.opt.gravity[2] == -2.0
+    assert env.current_mode == 1 and _model(env).opt.gravity[2] == -2.0
