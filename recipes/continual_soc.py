@@ -43,6 +43,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
 
 import json  # noqa: E402
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -60,6 +61,7 @@ from continual_soc_io import (
     summary_table,
     write_json,
 )
+from continual_soc_schema import composition_error_message
 from continual_soc_updaters import make_target_updater, make_updater
 from continual_soc_utils import (
     ConfigError,
@@ -70,10 +72,16 @@ from continual_soc_utils import (
     make_collector,
     make_env,
     make_replay_buffer,
+    memory_capacity,
+    method_label,
+    replay_kind,
+    sequence_name,
+    stream_frames,
     task_names,
     uses_mer,
     validate_config,
 )
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_options.checkpoint import (
@@ -85,7 +93,11 @@ from torchrl_options.checkpoint import (
 )
 from torchrl_options.data import drop_non_finite
 from torchrl_options.envs import eval_mode, evaluate_modes
-from torchrl_options.evaluation import plot_learning_curves, plot_performance_matrix
+from torchrl_options.evaluation import (
+    ContinualDiagnostics,
+    plot_learning_curves,
+    plot_performance_matrix,
+)
 from torchrl_options.modules import moe_expert_usage
 from torchrl_options.modules.option_stats import option_log_dict
 
@@ -186,6 +198,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     buffer = make_replay_buffer(cfg)
     target_updater = make_target_updater(cfg, agent.loss)
     updater = make_updater(cfg, agent.loss, buffer, target_updater)
+    # why the run forgot or transferred: options, experts and MER interference per task
+    diagnostics = ContinualDiagnostics(
+        tasks,
+        int(cfg.model.num_options) if is_option_algo(cfg.algo) else None,
+        task_boundaries=[i * frames_per_task for i in range(1, len(tasks))],
+    )
     resume_info = {}
     if checkpoint is not None:
         agent.loss.load_state_dict(checkpoint["loss"])
@@ -193,6 +211,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         updater.load_state_dict(checkpoint["updater"])
         load_replay_buffer_state(buffer, checkpoint["buffer"])  # onto the storage's device
         set_rng_states(checkpoint["rng"])
+        if "diagnostics" in checkpoint:  # checkpoints before the diagnostics have none
+            diagnostics.load_state_dict(checkpoint["diagnostics"])
         resume_info = {
             "resumed_from_frames": state["frames"],
             "buffer_fingerprint_at_resume": buffer_fingerprint(buffer),
@@ -227,6 +247,34 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             state["rows"][str(frames // frames_per_task - 1)] = returns
         run_logger.log_scalars({f"eval/{k}": v for k, v in returns.items()}, step=frames)
         log.info("frame %d eval %s", frames, {k: round(v, 1) for k, v in returns.items()})
+
+    def record_task_expert_usage(newest, task: int) -> None:
+        """The experts each option's gate routes this task's newest states to (clean routing);
+        the newest batch, since a MER reservoir mixes every task seen."""
+        sample = newest[: min(newest.shape[0], 2048)].clone()
+        sample["option"] = torch.arange(sample.shape[0], device=sample.device) % int(
+            cfg.model.num_options
+        )  # every gate routes the same states
+        with torch.no_grad(), eval_mode(agent.networks["actor"]):
+            agent.networks["actor"](sample)
+        usage = moe_expert_usage(agent.networks["actor"])
+        if usage:  # plain soc has no MoE layer
+            diagnostics.record_expert_usage(task, usage)
+
+    def task_change(next_task: int) -> None:
+        """What ``continual.*`` does at a task change (Continual World's protocol)."""
+        done = []
+        if replay_kind(cfg) == "fine_tuning":
+            buffer.empty()  # fine-tuning: the next task starts from an empty replay
+            done.append("replay emptied")
+        if cfg.continual.reset_optimizer:
+            updater.reset_optimizer()
+            done.append("optimizer state reset")
+        if cfg.continual.reset_alpha and not cfg.loss.fixed_alpha:
+            with torch.no_grad():
+                agent.loss.log_alpha.fill_(math.log(float(cfg.loss.alpha_init)))
+            done.append("alpha reset")
+        log.info("task change to %s: %s", tasks[next_task], ", ".join(done) or "nothing reset")
 
     if state["frames"] == 0 and state["initial"] is None:
         evaluation_point(0)
@@ -307,15 +355,25 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     for k, v in option_log_dict(flat, int(cfg.model.num_options)).items()
                 }
             )
+        if agent.selector is not None and flat.shape[0]:
+            diagnostics.record_options(task_of(frames), flat["option"])
+        if logs and "grad_cosine" in logs[0]:  # MER algos; NaN while the memory is empty
+            diagnostics.record_grad_cosine(
+                frames, torch.stack([e["grad_cosine"].float().cpu() for e in logs]).nanmean()
+            )
         for name, usage in moe_expert_usage(agent.networks["actor"]).items():
             for gate, row in enumerate(usage):
                 scalars[f"experts/{name or 'moe'}/gate{gate}_max_share"] = float(row.max())
         run_logger.log_scalars(scalars, step=frames)
 
+        if frames % frames_per_task == 0 and flat.shape[0] and is_option_algo(cfg.algo):
+            record_task_expert_usage(flat, task_of(frames))
         if frames >= state["next_eval"] or frames % frames_per_task == 0:
             evaluation_point(frames)
             while state["next_eval"] <= frames:
                 state["next_eval"] += int(cfg.eval.interval_frames)
+        if frames % frames_per_task == 0 and frames < total_frames:
+            task_change(frames // frames_per_task)  # before the checkpoint: resume sees it done
         if frames >= state["next_ckpt"] or frames == total_frames:
             save_checkpoint(
                 ckpt_path,
@@ -326,6 +384,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     "updater": updater.state_dict(),
                     "buffer": buffer.state_dict(),
                     "rng": get_rng_states(),
+                    "diagnostics": diagnostics.state_dict(),
                     "config": OmegaConf.to_container(cfg, resolve=True),
                 },
             )
@@ -335,7 +394,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     progress.close()
 
     results = finish(
-        cfg, run_dir, agent, eval_env, buffer, state, run_logger, time.time() - started
+        cfg,
+        run_dir,
+        agent,
+        eval_env,
+        buffer,
+        state,
+        run_logger,
+        time.time() - started,
+        diagnostics,
     )
     results.update(resume_info)
     write_json(run_dir / "results.json", results)
@@ -344,7 +411,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
 
 def finish(
-    cfg, run_dir: Path, agent, eval_env, buffer, state, run_logger: RunLogger, wall_time: float
+    cfg,
+    run_dir: Path,
+    agent,
+    eval_env,
+    buffer,
+    state,
+    run_logger: RunLogger,
+    wall_time: float,
+    diagnostics: ContinualDiagnostics,
 ) -> dict:
     """Performance matrix, continual metrics, plots, summary table."""
     tasks = task_names(cfg)
@@ -360,6 +435,9 @@ def finish(
         reference_paths=list(cfg.eval.reference_runs),
     )
     step = state["frames"]
+    memory = memory_capacity(cfg)
+    if replay_kind(cfg) == "fine_tuning":  # emptied at each task change: the last task's frames
+        memory = min(memory, int(cfg.env.frames_per_task))
     matrix_png = plot_performance_matrix(
         np.asarray(results["R"]), tasks, run_dir / "performance_matrix.png"
     )
@@ -386,6 +464,9 @@ def finish(
         )
         if usage_png is not None:
             run_logger.log_image("plots/expert_usage", usage_png, step)
+    diagnostic_pngs = diagnostics.plot(run_dir)
+    for png in diagnostic_pngs:
+        run_logger.log_image(f"diagnostics/{png.stem}", png, step)
     if cfg.eval.video:
         for task in tasks:
             try:
@@ -407,12 +488,26 @@ def finish(
     results.update(
         {
             "algo": cfg.algo,
+            "method": method_label(cfg),
+            "sequence": sequence_name(cfg),
+            "continual": {
+                "replay": replay_kind(cfg),
+                "memory_size": memory,  # transitions replayable at the end of the stream
+                "memory_fraction": memory / stream_frames(cfg),
+                "reset_optimizer": bool(cfg.continual.reset_optimizer),
+                "reset_alpha": bool(cfg.continual.reset_alpha),
+            },
             "seed": int(cfg.seed),
             "tasks": tasks,
             "frames": step,
             "wall_time_s": wall_time,
             "config": OmegaConf.to_container(cfg, resolve=True),
-            "plots": [str(p.name) for p in (matrix_png, curves_png, usage_png) if p is not None],
+            "plots": [
+                str(p.name)
+                for p in (matrix_png, curves_png, usage_png, *diagnostic_pngs)
+                if p is not None
+            ],
+            "diagnostics": diagnostics.to_dict(),
             "wandb_id": state["wandb_id"],
         }
     )
@@ -422,7 +517,7 @@ def finish(
 @hydra.main(version_base="1.3", config_path="config", config_name="continual_soc")
 def main(cfg: DictConfig) -> None:
     try:
-        validate_config(cfg)
+        cfg = validate_config(cfg)  # typed by continual_soc_schema; reads the reference runs
         train(cfg, Path(cfg.run_dir))  # raises ConfigError on a checkpoint of other tasks
     except ConfigError as err:
         # One line and exit code 2, like a command-line usage error.
@@ -433,5 +528,24 @@ def main(cfg: DictConfig) -> None:
         sys.exit(1)
 
 
+def cli() -> None:
+    """``main()``, with hydra's own config errors as one ``error:`` line and exit code 2 too.
+
+    Hydra composes the config before ``main`` runs; an unknown key without ``+``,
+    ``sequence=nope`` or an override it cannot parse would print several lines and exit 1.
+    With ``HYDRA_FULL_ERROR`` set, hydra raises them instead: caught here. (So other errors
+    show Python's full traceback; a user's own ``HYDRA_FULL_ERROR`` is left alone.)
+    """
+    if "HYDRA_FULL_ERROR" in os.environ:
+        main()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        main()
+    except HydraException as err:
+        print(f"error: {composition_error_message(err)}", file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

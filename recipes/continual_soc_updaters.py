@@ -42,6 +42,10 @@ class PlainUpdater:
     def update(self, batch) -> dict[str, torch.Tensor]:
         return dict(self.step(batch).items())
 
+    def reset_optimizer(self) -> None:
+        """Forget the optimizer state (Adam's moments and step counts), keep the parameters."""
+        self.optimizer.state.clear()
+
     def state_dict(self) -> dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict()}
 
@@ -85,6 +89,11 @@ class MERUpdater:
         out = self.mer.update(batch)
         self.target_updater.step()
         return {key: value.detach() for key, value in out.items() if value.numel() == 1}
+
+    def reset_optimizer(self) -> None:
+        """Forget the meta-optimizer's state (the inner steps are plain SGD: they have none)."""
+        if self.optimizer is not None:
+            self.optimizer.state.clear()
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -9,11 +9,23 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import json
 import logging
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
+from continual_soc_io import load_reference_curves
+from continual_soc_schema import (  # noqa: F401  (the constants: re-exported)
+    ALGOS,
+    COMPILE_MODES,
+    GATES,
+    REPLAY_KINDS,
+    SHARING,
+    ConfigError,
+    check_schema,
+)
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
@@ -42,15 +54,6 @@ from torchrl_options.objectives import SoftOptionCriticLoss
 
 logger = logging.getLogger(__name__)
 
-ALGOS = ("sac", "sac_mer", "soc", "soc_moe", "soc_moe_mer")
-GATES = ("topk", "product_key", "softmax")
-SHARING = ("components", "options", "none")
-COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-
-
-class ConfigError(ValueError):
-    """A bad recipe configuration; the recipe prints it on one line and exits with code 2."""
-
 
 def is_option_algo(algo: str) -> bool:
     return algo.startswith("soc")
@@ -62,6 +65,62 @@ def uses_mer(algo: str) -> bool:
 
 def uses_moe(cfg: DictConfig) -> bool:
     return "moe" in cfg.algo or bool(cfg.modular)
+
+
+def replay_kind(cfg: DictConfig) -> str:
+    """``continual.replay`` with ``auto`` resolved: ``reservoir`` for MER algos (their memory),
+    ``fine_tuning`` otherwise (Continual World's fine-tuning baseline)."""
+    kind = str(cfg.continual.replay)
+    if kind == "auto":
+        return "reservoir" if uses_mer(cfg.algo) else "fine_tuning"
+    return kind
+
+
+def memory_capacity(cfg: DictConfig) -> int:
+    """Transitions the replay memory can hold: the stream for ``perfect_memory``, else the cap."""
+    kind = replay_kind(cfg)
+    if kind == "reservoir":
+        return int(cfg.continual.memory_size)
+    if kind == "perfect_memory":
+        return stream_frames(cfg)
+    return int(cfg.optim.buffer_size)
+
+
+def stream_frames(cfg: DictConfig) -> int:
+    return int(cfg.env.frames_per_task) * len(task_descriptions(cfg))
+
+
+def method_label(cfg: DictConfig) -> str:
+    """The name a comparison gives this run's method: the algo, then what differs from the
+    algo's default protocol, e.g. ``sac``, ``sac+perfect_memory``, ``sac+reservoir``,
+    ``sac+oracle`` (observable mode), ``soc_moe_mer+modular``, ``sac+reset_optimizer``."""
+    parts = [str(cfg.algo)]
+    if bool(cfg.modular):
+        parts.append("modular")
+    if replay_kind(cfg) != replay_kind(OmegaConf.merge(cfg, {"continual": {"replay": "auto"}})):
+        parts.append(replay_kind(cfg))
+    if bool(cfg.env.observable_mode):
+        parts.append("oracle")
+    for key in ("reset_optimizer", "reset_alpha"):
+        if bool(cfg.continual[key]):
+            parts.append(key)
+    return "+".join(parts)
+
+
+SEQUENCE_DIR = Path(__file__).resolve().parent / "config" / "sequence"
+
+
+def sequence_name(cfg: DictConfig) -> str:
+    """``env.sequence`` when ``env.tasks`` are that sequence's tasks; else ``custom:<tasks>``
+    (``env.tasks=[...]`` overrode them), so no comparison mixes two different streams."""
+    names = task_names(cfg)
+    name = cfg.env.get("sequence")
+    path = SEQUENCE_DIR / f"{name}.yaml"
+    if name and path.exists():
+        registered = OmegaConf.to_container(OmegaConf.load(path).tasks, resolve=True)
+        if [mode.name for mode in parse_modes(registered)] == names:
+            return str(name)
+    return "custom:" + ",".join(names)
 
 
 def task_descriptions(cfg: DictConfig) -> list[Any]:
@@ -113,27 +172,59 @@ def _check_device(value: Any) -> None:
         raise ConfigError(f"device={value} but MPS is not available; use device=cpu")
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` naming the first bad key and the accepted values."""
+def validate_config(cfg: DictConfig) -> DictConfig:
+    """Raise :class:`ConfigError` naming the first bad key and its accepted values, before any
+    training; return ``cfg`` typed by the schema (``continual_soc_schema.RecipeConfig``).
 
-    def positive_int(key: str, value: Any) -> None:
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise ConfigError(f"{key} must be a positive integer, got {value!r}")
-
-    if cfg.algo not in ALGOS:
-        raise ConfigError(f"unknown algo {cfg.algo!r}; accepted: {', '.join(ALGOS)}")
+    Each key's type and range: :func:`~continual_soc_schema.check_schema`. Here the checks that
+    relate keys, and those that read the world: the device, the dm_control tasks (one domain,
+    no repeat) and every ``eval.reference_runs`` file (read now, not after the whole run).
+    """
+    cfg = check_schema(cfg)
     if cfg.modular and not is_option_algo(cfg.algo):
         raise ConfigError(
             f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
         )
     _check_device(cfg.device)
+    names = _check_tasks(cfg)
+    workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch
+    if cfg.env.frames_per_task % (per_batch) or per_batch % workers:
+        raise ConfigError(
+            f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
+            f"{per_batch}, itself a multiple of collector.num_workers={workers}"
+        )
+    if cfg.compile.cudagraphs and (
+        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
+    ):
+        raise ConfigError(
+            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
+            f"got device={cfg.device} algo={cfg.algo}"
+        )
+    model = cfg.model
+    if uses_moe(cfg) and model.gate != "softmax" and model.top_k > model.num_experts:
+        raise ConfigError(
+            f"model.top_k must be in [1, model.num_experts={model.num_experts}], got {model.top_k}"
+        )
+    _validate_continual(cfg)
+    if cfg.exploration.eps_end > cfg.exploration.eps_init:
+        raise ConfigError(
+            "exploration: need 0 <= eps_end <= eps_init <= 1, got "
+            f"eps_init={cfg.exploration.eps_init}, eps_end={cfg.exploration.eps_end}"
+        )
+    _check_reference_runs(cfg, names)
+    return cfg
+
+
+def _check_tasks(cfg: DictConfig) -> list[str]:
+    """``env.tasks``'s mode names: parsed, none repeated, all of one dm_control domain."""
     tasks = task_descriptions(cfg)
     if not tasks:
         raise ConfigError("env.tasks must list at least one task, e.g. [cartpole-balance]")
     try:
-        names = [parse_mode(task).name for task in tasks]
+        modes = [parse_mode(task) for task in tasks]
     except (ValueError, KeyError, TypeError) as err:
         raise ConfigError(f"env.tasks: {err}") from None
+    names = [mode.name for mode in modes]
     repeated = sorted({name for name in names if names.count(name) > 1})
     if repeated:
         # compared by mode name: two spellings of one mode are one task
@@ -141,87 +232,72 @@ def validate_config(cfg: DictConfig) -> None:
             f"env.tasks must not repeat a task (one pass, never revisited), got {names}; "
             f"repeated: {repeated}"
         )
-    for key, value in (
-        ("env.frames_per_task", cfg.env.frames_per_task),
-        ("env.frame_skip", cfg.env.frame_skip),
-        ("env.max_episode_steps", cfg.env.max_episode_steps),
-        ("collector.frames_per_batch", cfg.collector.frames_per_batch),
-        ("collector.num_workers", cfg.collector.num_workers),
-        ("optim.batch_size", cfg.optim.batch_size),
-        ("optim.buffer_size", cfg.optim.buffer_size),
-        ("eval.interval_frames", cfg.eval.interval_frames),
-        ("eval.episodes", cfg.eval.episodes),
-        ("checkpoint.interval_frames", cfg.checkpoint.interval_frames),
-        ("model.hidden", cfg.model.hidden),
-        ("model.num_options", cfg.model.num_options),
-        ("optim.max_consecutive_skips", cfg.optim.max_consecutive_skips),
-    ):
-        positive_int(key, value)
-    workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch
-    if cfg.env.frames_per_task % (per_batch) or per_batch % workers:
+    domains = sorted({mode.domain for mode in modes})
+    if len(domains) > 1:
+        # else the hidden-mode env refuses them at its construction, with a traceback
         raise ConfigError(
-            f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
-            f"{per_batch}, itself a multiple of collector.num_workers={workers}"
+            f"env.tasks must all be tasks of one dm_control domain (one env, one observation "
+            f"and action space), got the domains {domains} in {names}"
         )
-    compile_cfg = cfg.compile
-    if not isinstance(compile_cfg.compile, bool) or not isinstance(compile_cfg.cudagraphs, bool):
+    return names
+
+
+def _check_reference_runs(cfg: DictConfig, names: list[str]) -> None:
+    """Reads every ``eval.reference_runs`` file as the results will (``load_reference_curves``)."""
+    for index, path in enumerate(cfg.eval.reference_runs):
+        key = f"eval.reference_runs[{index}]={path!r}"
+        try:
+            ((task, (frames, _)),) = load_reference_curves([str(path)], []).items()
+        except OSError as err:
+            reason = err.strerror or type(err).__name__
+        except json.JSONDecodeError as err:
+            reason = f"not JSON ({err.msg}, line {err.lineno})"
+        except KeyError as err:
+            reason = f"no key {err} (a results.json holds tasks, curves and config)"
+        except (IndexError, TypeError, ValueError, AttributeError) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        else:
+            if frames.size:
+                if task not in names:
+                    logger.warning("%s is a run of %s, not one of env.tasks %s", key, task, names)
+                continue
+            reason = f"its curve of {task} holds no evaluation during that task"
+        raise ConfigError(f"{key} must be a readable results.json of a single-task run: {reason}")
+
+
+def _validate_continual(cfg: DictConfig) -> None:
+    continual = cfg.continual
+    memory = continual.memory_size
+    if continual.reset_optimizer and cfg.compile.cudagraphs:
         raise ConfigError(
-            "compile.compile and compile.cudagraphs must be true or false, got "
-            f"{compile_cfg.compile!r} and {compile_cfg.cudagraphs!r}"
+            "continual.reset_optimizer=true clears the optimizer state that compile.cudagraphs=true "
+            "captured; use one or the other"
         )
-    if compile_cfg.compile_mode not in COMPILE_MODES:
+    kind = replay_kind(cfg)
+    if kind == "fine_tuning" and uses_mer(cfg.algo):
         raise ConfigError(
-            f"compile.compile_mode must be one of {', '.join(map(str, COMPILE_MODES))}, "
-            f"got {compile_cfg.compile_mode!r}"
+            f"continual.replay=fine_tuning empties the replay at each task change, but {cfg.algo} "
+            "replays memories of past tasks: use reservoir (its default) or perfect_memory"
         )
-    if compile_cfg.cudagraphs and (
-        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
-    ):
+    stream = stream_frames(cfg)
+    if kind == "perfect_memory" and not uses_mer(cfg.algo) and cfg.optim.buffer_size < stream:
         raise ConfigError(
-            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
-            f"got device={cfg.device} algo={cfg.algo}"
+            f"continual.replay=perfect_memory keeps the whole stream ({stream} frames), but "
+            f"optim.buffer_size={cfg.optim.buffer_size} is smaller; raise it to >= {stream}"
         )
-    if cfg.optim.updates_per_batch < 0:
+    batch = cfg.optim.batch_size
+    capacity_key = {"reservoir": "continual.memory_size", "fine_tuning": "optim.buffer_size"}
+    if kind in capacity_key and memory_capacity(cfg) < batch:
         raise ConfigError(
-            f"optim.updates_per_batch must be >= 0, got {cfg.optim.updates_per_batch}"
+            f"{capacity_key[kind]}={memory_capacity(cfg)} must be >= optim.batch_size={batch}: "
+            f"the {kind} replay of {cfg.algo} samples batches of optim.batch_size from it"
         )
-    if uses_moe(cfg):
-        positive_int("model.num_experts", cfg.model.num_experts)
-        if cfg.model.gate != "softmax" and not 1 <= cfg.model.top_k <= cfg.model.num_experts:
-            raise ConfigError(
-                f"model.top_k must be in [1, model.num_experts={cfg.model.num_experts}], got {cfg.model.top_k}"
-            )
-        if cfg.model.gate not in GATES:
-            raise ConfigError(
-                f"model.gate must be one of {', '.join(GATES)}, got {cfg.model.gate!r}"
-            )
-    if cfg.modular and cfg.model.sharing not in SHARING:
-        raise ConfigError(
-            f"model.sharing must be one of {', '.join(SHARING)}, got {cfg.model.sharing!r}"
-        )
-    if cfg.collector.backend not in ("local", "ray", "distributed"):
-        raise ConfigError(
-            f"collector.backend must be local, ray or distributed, got {cfg.collector.backend!r}"
-        )
-    if cfg.logger.backend not in ("wandb", "csv", "none"):
-        raise ConfigError(f"logger.backend must be wandb, csv or none, got {cfg.logger.backend!r}")
-    if cfg.logger.mode not in ("auto", "online", "offline"):
-        raise ConfigError(f"logger.mode must be auto, online or offline, got {cfg.logger.mode!r}")
-    if uses_mer(cfg.algo):
-        positive_int("mer.num_batches", cfg.mer.num_batches)
-        positive_int("mer.batches_per_step", cfg.mer.batches_per_step)
-        positive_int("mer.memory_size", cfg.mer.memory_size)
-        for key in ("within_batch_beta", "across_batch_gamma"):
-            if not 0.0 < cfg.mer[key] <= 1.0:
-                raise ConfigError(f"mer.{key} must be in (0, 1], got {cfg.mer[key]}")
-        if cfg.mer.meta_optimizer not in ("adam", "none"):
-            raise ConfigError(
-                f"mer.meta_optimizer must be adam or none, got {cfg.mer.meta_optimizer!r}"
-            )
-    if not 0.0 <= cfg.exploration.eps_end <= cfg.exploration.eps_init <= 1.0:
-        raise ConfigError(
-            "exploration: need 0 <= eps_end <= eps_init <= 1, got "
-            f"eps_init={cfg.exploration.eps_init}, eps_end={cfg.exploration.eps_end}"
+    if kind == "reservoir" and memory >= stream:
+        logger.warning(
+            "continual.memory_size=%d holds the whole stream (%d frames): the reservoir is a "
+            "perfect memory",
+            memory,
+            stream,
         )
 
 
@@ -392,21 +468,26 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """Reservoir memory for MER algos (uniform over everything seen), FIFO otherwise.
+    """The replay memory of ``continual.replay`` (:func:`replay_kind`).
+
+    ``reservoir``: a uniform sample of everything seen, of ``continual.memory_size`` (MER's
+    memory, and Continual World's reservoir baseline for the other algos); ``perfect_memory``:
+    the whole stream; ``fine_tuning``: FIFO of ``optim.buffer_size``, which the recipe empties
+    at each task change.
 
     The storage lives on ``cfg.device`` (as in TorchRL's sota recipes): written batches are
     cast there and sampled batches come from there.
     """
     device = learner_device(cfg)
-    if uses_mer(cfg.algo):
+    if replay_kind(cfg) == "reservoir":
         return TensorDictReplayBuffer(
-            storage=LazyTensorStorage(int(cfg.mer.memory_size), device=device),
+            storage=LazyTensorStorage(memory_capacity(cfg), device=device),
             writer=ReservoirWriter(seed=int(cfg.seed)),
             sampler=RandomSampler(),
             batch_size=int(cfg.optim.batch_size),
         )
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(cfg.optim.buffer_size), device=device),
+        storage=LazyTensorStorage(memory_capacity(cfg), device=device),
         sampler=RandomSampler(),
         batch_size=int(cfg.optim.batch_size),
     )

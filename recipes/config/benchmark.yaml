@@ -4,10 +4,10 @@
 #   python recipes/continual_soc.py --config-name benchmark -m algo=sac env.tasks=[cartpole-balance],[cartpole-balance_sparse],[cartpole-swingup]
 defaults:
   - continual_soc
+  - override sequence: cartpole4
   - _self_
 
 env:
-  tasks: [cartpole-balance, cartpole-balance_sparse, cartpole-swingup, cartpole-swingup_sparse]
   frames_per_task: 50000
 
 model:
@@ -15,6 +15,9 @@ model:
   num_options: 4
   num_experts: 16
   top_k: 2
+
+continual:
+  memory_size: 50000     # 25 % of the 200 000-frame stream
 
 optim:
   batch_size: 256

@@ -1,6 +1,11 @@
 # Default continual run: finishes on a 2-core CPU in about 6 minutes and visibly learns.
 # Every key can be overridden on the command line: python recipes/continual_soc.py algo=sac seed=1
 # Other configs: --config-name benchmark (the real comparison), --config-name paper (GPU / cluster).
+# Every key's type and accepted values: recipes/continual_soc_schema.py, checked before training.
+
+defaults:
+  - _self_
+  - sequence: default    # the env.tasks of recipes/config/sequence/<name>.yaml (sequence=reversed_actuator)
 
 algo: soc_moe_mer        # sac | sac_mer | soc | soc_moe | soc_moe_mer (the paper's method)
 modular: false           # modular option critic (paper §4.3): per-component gates at every layer
@@ -11,9 +16,10 @@ run_dir: ${hydra:runtime.output_dir} # hydra.run.dir below; one per job in a swe
 resume: false            # continue the run in run_dir from its last checkpoint
 
 env:
-  tasks: [cartpole-balance, cartpole-balance_sparse, cartpole-swingup]   # one pass, in order
-  # also reward modes (cartpole-balance_left) and physics-mode dicts, named as parse_mode names
-  # them: 'env.tasks=[cartpole-balance,{base:cartpole-balance,gravity:[0,0,-4.9]}]' (name: to rename)
+  # sequence (a name) and tasks (one pass, in order) come from the sequence group above;
+  # env.tasks=[...] overrides the tasks: dm_control tasks, reward modes (cartpole-balance_left)
+  # and physics-mode dicts, named as parse_mode names them (name: to rename), e.g.
+  # 'env.tasks=[cartpole-balance,{base:cartpole-balance,gravity:[0,0,-4.9]}]'
   frames_per_task: 8000  # agent steps per task
   frame_skip: 4          # action repeat
   max_episode_steps: 250 # agent steps (1000 physics steps / frame_skip)
@@ -56,8 +62,15 @@ mer:                     # Meta-Experience Replay (sac_mer, soc_moe_mer)
   across_batch_gamma: 0.3 # gamma: across-batch Reptile rate
   num_batches: 1         # s
   batches_per_step: 2    # k: the current batch + k-1 memory batches
-  memory_size: 50000     # reservoir capacity
   meta_optimizer: adam   # adam | none: Adam on the Reptile displacement (see the MER docs)
+
+continual:               # what happens at a task change (README "Continual protocol")
+  replay: auto           # auto: fine_tuning, or reservoir for *_mer | fine_tuning: FIFO replay
+                         # emptied at each task change | perfect_memory: nothing ever dropped
+                         # (optim.buffer_size >= the stream) | reservoir: continual.memory_size
+  memory_size: 6000      # every bounded memory (MER's, the reservoir baseline): 25 % of 24 000
+  reset_optimizer: false # fresh optimizer state (Adam moments) at each task change
+  reset_alpha: false     # entropy coefficient back to loss.alpha_init at each task change
 
 compile:                 # torch.compile of the update step (TorchRL sota recipes' keys)
   compile: false         # plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss

@@ -3,10 +3,10 @@
 #   python recipes/continual_soc.py --config-name paper device=cuda
 defaults:
   - continual_soc
+  - override sequence: walker_backward
   - _self_
 
 env:
-  tasks: [walker-walk, walker-walk_backward, walker-run, walker-run_backward]
   frames_per_task: 500000
   frame_skip: 2
   max_episode_steps: 500
@@ -24,8 +24,10 @@ optim:
   updates_per_batch: 500
   buffer_size: 1000000
 
-mer:
+continual:
   memory_size: 1000000
+
+mer:
   batches_per_step: 5
   num_batches: 2
 

@@ -24,7 +24,7 @@ TINY = [
     "model.hidden=32",
     "model.num_experts=4",
     "model.expert_hidden=16",
-    "mer.memory_size=1000",
+    "continual.memory_size=1000",
 ]
 
 

@@ -66,9 +66,10 @@ def test_non_finite_transitions_are_dropped_before_buffers_and_counted(
 
 
 def test_consecutive_non_finite_updates_stop_the_run_with_one_error_line(tmp_path):
-    # alpha = inf makes every SAC loss non-finite: each update is skipped, three in a row stop
+    # alpha = 1e300 is a valid config (a finite number > 0) that overflows float32 (the loss's
+    # log_alpha.exp() is inf): every SAC loss is non-finite, each update is skipped, 3 in a row stop
     args = [
-        "algo=sac", "loss.alpha_init=inf", "optim.max_consecutive_skips=3", *TINY,
+        "algo=sac", "loss.alpha_init=1e300", "optim.max_consecutive_skips=3", *TINY,
         "env.tasks=[cartpole-balance]", "logger.backend=none", f"hydra.run.dir={tmp_path}",
     ]  # fmt: skip
     out = subprocess.run(

@@ -78,18 +78,37 @@ def _hopper_hop_backward(physics: Any) -> float:
     return float(standing * hopping)
 
 
+def _cartpole_balanced(physics: Any) -> float:
+    # cartpole.Balance._get_reward (smooth) without its centring term.
+    upright = (physics.pole_angle_cosine() + 1) / 2
+    small_control = rewards.tolerance(
+        physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic"
+    )[0]
+    small_control = (4 + small_control) / 5
+    small_velocity = rewards.tolerance(physics.angular_vel(), margin=5).min()
+    small_velocity = (1 + small_velocity) / 2
+    return float(upright.mean() * small_control * small_velocity)
+
+
 def _cartpole_offset(target_position: float) -> Callable[[Any], float]:
     # cartpole.Balance._get_reward (smooth) with the cart centred on ``target_position``.
     def reward(physics: Any) -> float:
-        upright = (physics.pole_angle_cosine() + 1) / 2
         centered = (1 + rewards.tolerance(physics.cart_position() - target_position, margin=2)) / 2
-        small_control = rewards.tolerance(
-            physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic"
-        )[0]
-        small_control = (4 + small_control) / 5
-        small_velocity = rewards.tolerance(physics.angular_vel(), margin=5).min()
-        small_velocity = (1 + small_velocity) / 2
-        return float(upright.mean() * small_control * small_velocity * centered)
+        return float(_cartpole_balanced(physics) * centered)
+
+    return reward
+
+
+def _cartpole_park(target_position: float) -> Callable[[Any], float]:
+    # cartpole.Balance._get_reward (smooth) with the cart parked within 0.25 of
+    # ``target_position`` (gaussian margin 0.5): unlike _cartpole_offset's (1 + tolerance) / 2,
+    # the wrong side earns nothing (0.006 at -target), so parking left and parking right are
+    # conflicting rewards, while the start state (x = 0) still earns 0.56 of the maximum.
+    def reward(physics: Any) -> float:
+        parked = rewards.tolerance(
+            physics.cart_position() - target_position, bounds=(-0.25, 0.25), margin=0.5
+        )
+        return float(_cartpole_balanced(physics) * parked)
 
     return reward
 
@@ -108,6 +127,9 @@ REWARD_MODES: dict[str, dict[str, RewardMode]] = {
     },
     "cartpole": {
         "balance_left": RewardMode("balance", _cartpole_offset(-1.0), "balance at x = -1"),
+        "balance_right": RewardMode("balance", _cartpole_offset(1.0), "balance at x = +1"),
+        "park_left": RewardMode("balance", _cartpole_park(-0.5), "balance parked at x = -0.5"),
+        "park_right": RewardMode("balance", _cartpole_park(0.5), "balance parked at x = +0.5"),
         "swingup_left": RewardMode("swingup", _cartpole_offset(-1.0), "swing up at x = -1"),
     },
 }

@@ -1,5 +1,6 @@
 """Continual-learning metrics over the performance matrix R[i, j], and their plots."""
 
+from torchrl_options.evaluation.diagnostics import ContinualDiagnostics as ContinualDiagnostics
 from torchrl_options.evaluation.metrics import (
     area_under_curve,
     average_performance,

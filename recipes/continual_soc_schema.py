@@ -1,0 +1,397 @@
+"""The recipe's config schema: every key of ``recipes/config/*.yaml``, its type and accepted values.
+
+One hydra structured config (a dataclass) per group — ``env``, ``model``, ``loss``, ``optim``,
+``exploration``, ``mer``, ``continual``, ``compile``, ``collector``, ``eval``, ``logger``,
+``checkpoint`` — under :class:`RecipeConfig`, which adds the top-level keys. The yaml files keep
+the defaults and say what each key means; the schema holds no default (every key is ``???``),
+only what a value may be: its type annotation, and its range or choices (``check=``).
+
+:func:`check_schema` merges a composed config into :class:`RecipeConfig` (types, unknown and
+missing keys) and checks every key's range; ``continual_soc_utils.validate_config`` calls it,
+then checks what relates keys and what reads the world (the device, the dm_control tasks, the
+reference runs' files). Every failure is a :class:`ConfigError` naming the key and its accepted
+values, which the recipe prints as one ``error:`` line with exit code 2.
+
+The schema is not in the yaml's ``defaults`` (hydra's own structured-config validation): hydra
+would refuse a wrong type while composing, before ``main`` runs, on several lines with exit
+code 1, while ``compose`` + ``validate_config`` must refuse every bad config in one message.
+
+Examples:
+    >>> from omegaconf import OmegaConf
+    >>> try:
+    ...     check_schema(OmegaConf.create({"seed": "abc"}))
+    ... except ConfigError as err:
+    ...     print(err)
+    seed must be an integer in [0, 2147483647], got 'abc'
+    >>> unknown_key_message("env.frames_per_tasks")  # doctest: +ELLIPSIS
+    'unknown key env.frames_per_tasks (did you mean env.frames_per_task?); env accepts: ...'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import re
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import (
+    ConfigAttributeError,
+    ConfigKeyError,
+    OmegaConfBaseException,
+    ValidationError,
+)
+
+ALGOS = ("sac", "sac_mer", "soc", "soc_moe", "soc_moe_mer")
+GATES = ("topk", "product_key", "softmax")
+SHARING = ("components", "options", "none")
+REPLAY_KINDS = ("auto", "fine_tuning", "perfect_memory", "reservoir")
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+# keys that moved: an override of the old name says where to
+RENAMED = {"mer.memory_size": "continual.memory_size"}
+SEED_MAX = 2**31 - 1  # numpy and dm_control seeds are < 2**32; the recipe adds offsets
+
+
+class ConfigError(ValueError):
+    """A bad recipe configuration; the recipe prints it on one line and exits with code 2."""
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A number between ``low`` and ``high`` (``None``: unbounded), finite, ends open or closed."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def accepts(self, value: Any) -> bool:
+        if not math.isfinite(value):
+            return False
+        above = self.low is None or (value > self.low if self.low_open else value >= self.low)
+        below = self.high is None or (value < self.high if self.high_open else value <= self.high)
+        return above and below
+
+    def describe(self, kind: type) -> str:
+        if self.high is None:
+            if kind is int and self.low == 0 and self.low_open:
+                return "a positive integer"
+            bound = f"{'>' if self.low_open else '>='} {self.low}"
+            return f"an integer {bound}" if kind is int else f"a finite number {bound}"
+        opening, closing = "(" if self.low_open else "[", ")" if self.high_open else "]"
+        ends = f"{opening}{self.low}, {self.high}{closing}"
+        return f"an integer in {ends}" if kind is int else f"in {ends}"
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """One of ``values`` (``None`` written ``null``, as in yaml)."""
+
+    values: tuple[Any, ...]
+
+    def accepts(self, value: Any) -> bool:
+        return value in self.values
+
+    def describe(self, kind: type) -> str:
+        return "one of " + ", ".join("null" if v is None else str(v) for v in self.values)
+
+
+POSITIVE = Interval(low=0, low_open=True)
+NON_NEGATIVE = Interval(low=0)
+UNIT = Interval(low=0, high=1)  # [0, 1]
+RATE = Interval(low=0, high=1, low_open=True)  # (0, 1]
+
+
+def key(check: Interval | OneOf | None = None, *, accepted: str = "", message: str = "") -> Any:
+    """A schema field (no default: the yaml has it): ``check`` its range or choices,
+    ``accepted`` words for its values (else from its type and check), ``message`` a format
+    string (``{key}``, ``{value!r}``, ``{accepted}``) for its error."""
+    return field(
+        default=MISSING, metadata={"check": check, "accepted": accepted, "message": message}
+    )
+
+
+@dataclass
+class EnvConfig:
+    """``env.*``: the continual stream (``sequence`` and ``tasks`` from the sequence group)."""
+
+    sequence: str | None = None  # a name; None for a custom task list
+    tasks: list[Any] = key(accepted="a list of tasks, e.g. [cartpole-balance]")
+    frames_per_task: int = key(POSITIVE)
+    frame_skip: int = key(POSITIVE)
+    max_episode_steps: int = key(POSITIVE)
+    observable_mode: bool = key()
+
+
+@dataclass
+class ModelConfig:
+    hidden: int = key(POSITIVE)
+    num_options: int = key(POSITIVE)
+    num_experts: int = key(POSITIVE)
+    top_k: int = key(POSITIVE)
+    expert_hidden: int = key(POSITIVE)
+    gate: str = key(OneOf(GATES))
+    sharing: str = key(OneOf(SHARING))
+
+
+@dataclass
+class LossConfig:
+    gamma: float = key(UNIT)
+    tau: float = key(RATE)
+    alpha_init: float = key(POSITIVE)
+    fixed_alpha: bool = key()
+    termination_reg: float = key(NON_NEGATIVE)
+    balancing_coef: float = key(NON_NEGATIVE)
+
+
+@dataclass
+class OptimConfig:
+    lr: float = key(POSITIVE)
+    batch_size: int = key(POSITIVE)
+    updates_per_batch: int = key(NON_NEGATIVE)
+    init_random_frames: int = key(NON_NEGATIVE)
+    buffer_size: int = key(POSITIVE)
+    max_grad_norm: float = key(POSITIVE)
+    max_consecutive_skips: int = key(POSITIVE)
+
+
+@dataclass
+class ExplorationConfig:
+    eps_init: float = key(UNIT)
+    eps_end: float = key(UNIT)
+    annealing_frames: int = key(POSITIVE)
+
+
+@dataclass
+class MerConfig:
+    inner_lr: float = key(POSITIVE)
+    within_batch_beta: float = key(RATE)
+    across_batch_gamma: float = key(RATE)
+    num_batches: int = key(POSITIVE)
+    batches_per_step: int = key(POSITIVE)
+    meta_optimizer: str = key(OneOf(("adam", "none")))
+
+
+@dataclass
+class ContinualConfig:
+    replay: str = key(OneOf(REPLAY_KINDS))
+    memory_size: int = key(POSITIVE)
+    reset_optimizer: bool = key()
+    reset_alpha: bool = key()
+
+
+@dataclass
+class CompileConfig:
+    compile: bool = key(
+        message="compile.compile and compile.cudagraphs must be true or false, got {key}={value!r}"
+    )
+    compile_mode: str | None = key(OneOf(COMPILE_MODES))
+    cudagraphs: bool = key(
+        message="compile.compile and compile.cudagraphs must be true or false, got {key}={value!r}"
+    )
+
+
+@dataclass
+class CollectorConfig:
+    frames_per_batch: int = key(POSITIVE)
+    num_workers: int = key(POSITIVE)
+    backend: str = key(OneOf(("local", "ray", "distributed")))
+    launcher: str = key(OneOf(("mp", "submitit", "submitit_delayed")))  # DistributedCollector's
+
+
+@dataclass
+class EvalConfig:
+    interval_frames: int = key(POSITIVE)
+    episodes: int = key(POSITIVE)
+    video: bool = key()
+    reference_runs: list[str] = key(accepted="a list of paths to results.json files")
+
+
+@dataclass
+class LoggerConfig:
+    backend: str = key(OneOf(("wandb", "csv", "none")))
+    mode: str = key(OneOf(("auto", "online", "offline")))
+    project: str = key()
+    exp_name: str = key()
+
+
+@dataclass
+class CheckpointConfig:
+    interval_frames: int = key(POSITIVE)
+
+
+@dataclass
+class RecipeConfig:
+    """The whole config of ``recipes/continual_soc.py``: top-level keys and one node per group."""
+
+    algo: str = key(OneOf(ALGOS), message="unknown algo {value!r}; algo must be {accepted}")
+    modular: bool = key()
+    seed: int = key(Interval(low=0, high=SEED_MAX))
+    device: str = key(accepted="a torch device: cpu, cuda, cuda:1, ...")
+    num_threads: int = key(POSITIVE)
+    run_dir: str = key(accepted="a directory path")
+    resume: bool = key()
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    mer: MerConfig = field(default_factory=MerConfig)
+    continual: ContinualConfig = field(default_factory=ContinualConfig)
+    compile: CompileConfig = field(default_factory=CompileConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _fields(node: type) -> dict[str, tuple[dataclasses.Field, Any]]:
+    """``{name: (field, type)}`` of a schema dataclass, its annotations resolved."""
+    hints = typing.get_type_hints(node)
+    return {f.name: (f, hints[f.name]) for f in dataclasses.fields(node)}
+
+
+def _lookup(full_key: str) -> tuple[type | None, dataclasses.Field | None, Any]:
+    """``(group dataclass, field, type)`` of ``"env.frames_per_task"`` (list indices dropped);
+    ``(None, None, None)`` past the schema's dataclasses."""
+    node: type | None = RecipeConfig
+    found: tuple[dataclasses.Field | None, Any] = (None, None)
+    for name in re.sub(r"\[\d+\]", "", full_key).split("."):
+        if node is None or name not in _fields(node):
+            return None, None, None
+        found = _fields(node)[name]
+        parent, node = node, found[1] if dataclasses.is_dataclass(found[1]) else None
+    return parent, *found
+
+
+def _optional_of(kind: Any) -> Any:
+    """``X`` for ``X | None`` (and ``Optional[X]``), else ``None``."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        (inner,) = [a for a in typing.get_args(kind) if a is not type(None)]
+        return inner
+    return None
+
+
+def _describe_type(kind: Any) -> str:
+    if _optional_of(kind) is not None:
+        return f"{_describe_type(_optional_of(kind))} or null"
+    if typing.get_origin(kind) is list:
+        return "a list"
+    names = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+    return names.get(kind, getattr(kind, "__name__", str(kind)))
+
+
+def accepted_values(full_key: str) -> str:
+    """What ``full_key`` accepts, in words: ``"a positive integer"``, ``"in (0, 1]"``, ..."""
+    _, schema_field, kind = _lookup(full_key)
+    if schema_field is None:
+        return "nothing (not a key of the recipe's config)"
+    meta = schema_field.metadata
+    if meta.get("accepted"):
+        return meta["accepted"]
+    check = meta.get("check")
+    base = _optional_of(kind) or kind
+    return check.describe(base) if check is not None else _describe_type(kind)
+
+
+def bad_value_message(full_key: str, value: Any) -> str:
+    """``"<key> must be <accepted values>, got <value>"`` (or the key's own ``message``)."""
+    _, schema_field, _ = _lookup(full_key)
+    template = (schema_field.metadata.get("message") if schema_field else "") or (
+        "{key} must be {accepted}, got {value!r}"
+    )
+    return template.format(key=full_key, value=value, accepted=accepted_values(full_key))
+
+
+def unknown_key_message(full_key: str) -> str:
+    """An unknown key, the keys its group accepts and the closest one, e.g. for a typo."""
+    if full_key in RENAMED:
+        return f"unknown key {full_key}: it is now {RENAMED[full_key]}"
+    group, _, name = full_key.rpartition(".")
+    node = RecipeConfig if not group else _lookup(group)[2]
+    if not dataclasses.is_dataclass(node):
+        return f"unknown key {full_key}"
+    names = list(_fields(node))
+    close = difflib.get_close_matches(name, names, n=1)
+    prefix = f"{group}." if group else ""
+    hint = f" (did you mean {prefix}{close[0]}?)" if close else ""
+    return f"unknown key {full_key}{hint}; {group or 'the config'} accepts: {', '.join(names)}"
+
+
+def _raw_value(cfg: DictConfig, full_key: str) -> Any:
+    try:
+        value = OmegaConf.select(cfg, full_key, throw_on_missing=False)
+    except OmegaConfBaseException:
+        return "<unresolvable>"
+    if isinstance(value, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(value)
+    return value
+
+
+def _first_line(err: OmegaConfBaseException) -> str:
+    return (getattr(err, "msg", None) or str(err)).strip().splitlines()[0]
+
+
+def check_schema(cfg: DictConfig) -> DictConfig:
+    """``cfg`` merged into :class:`RecipeConfig`, each key checked on its own.
+
+    Raises :class:`ConfigError` for the first key that is unknown, missing, of the wrong type
+    (a bool must be ``true`` / ``false``: no ``1`` or ``"yes"``) or out of its range (numbers
+    must also be finite). Returns the typed config (e.g. ``optim.lr=1`` becomes ``1.0``).
+    """
+    try:
+        typed = OmegaConf.merge(OmegaConf.structured(RecipeConfig), cfg)
+    except (ConfigKeyError, ConfigAttributeError) as err:
+        raise ConfigError(unknown_key_message(err.full_key)) from None
+    except ValidationError as err:
+        raise ConfigError(bad_value_message(err.full_key, _raw_value(cfg, err.full_key))) from None
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"{err.full_key}: {_first_line(err)}") from None
+    _check_node(RecipeConfig, typed, cfg, "")
+    return typed
+
+
+def _check_node(node: type, typed: DictConfig, raw: DictConfig, prefix: str) -> None:
+    for name, (schema_field, kind) in _fields(node).items():
+        full_key = prefix + name
+        if OmegaConf.is_missing(typed, name):  # never resolves an interpolation (run_dir's)
+            raise ConfigError(f"{full_key} is missing: it must be {accepted_values(full_key)}")
+        if dataclasses.is_dataclass(kind):
+            _check_node(kind, typed[name], raw, full_key + ".")
+            continue
+        check = schema_field.metadata.get("check")
+        if kind is not bool and check is None:
+            continue
+        try:
+            value = typed[name]
+        except OmegaConfBaseException as err:  # an interpolation that does not resolve
+            raise ConfigError(f"{full_key}: {_first_line(err)}") from None
+        if kind is bool and not isinstance(_raw_value(raw, full_key), bool):
+            # OmegaConf reads 1, 2 and "yes" as true: a typo of a bool is refused instead
+            raise ConfigError(bad_value_message(full_key, _raw_value(raw, full_key)))
+        if check is not None and not check.accepts(value):  # the value as given: -1, not -1.0
+            raise ConfigError(bad_value_message(full_key, _raw_value(raw, full_key)))
+
+
+def composition_error_message(err: Exception) -> str:
+    """Hydra's own composition error (an unknown key without ``+``, ``sequence=nope``, an
+    override it cannot parse) on one line; unknown keys as :func:`unknown_key_message`."""
+    cause = err.__cause__
+    if isinstance(cause, (ConfigKeyError, ConfigAttributeError)):
+        full_key = getattr(cause, "full_key", None)
+        if full_key and _lookup(full_key)[1] is None:
+            return unknown_key_message(full_key)
+    text = str(err).split("Config search path:")[0]
+    text = re.sub(r":\s*\n\t", ": ", text)  # "Available options in 'sequence':\n\ta\n\tb"
+    text = re.sub(r"\n\t", ", ", text)
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if isinstance(cause, OmegaConfBaseException):
+        lines.append(_first_line(cause))
+    return "; ".join(lines) or type(err).__name__

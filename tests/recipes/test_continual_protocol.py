@@ -1,0 +1,213 @@
+"""The continual protocol of recipes/continual_soc.py (``continual.*``, issue 14 §0): what the
+replay holds after a task change for fine-tuning, perfect memory and the reservoir baseline,
+optimizer and entropy-coefficient resets, the named sequences, the method labels of results.json,
+and the per-task diagnostics. Real dm_control, real TorchRL collectors and replay buffers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from tests.recipes.test_continual_soc import TINY, _compose
+from torchrl_options.checkpoint import load_checkpoint
+
+FRAMES_PER_TASK = 100  # TINY_BUDGET's
+
+
+def _run(recipe, tmp_path, overrides):
+    run_dir = tmp_path / "run"
+    cfg = _compose([*TINY, "logger.backend=none", f"run_dir={run_dir}", *overrides])
+    return cfg, run_dir, recipe.train(cfg, run_dir)
+
+
+def _replayed_modes(utils, cfg, run_dir) -> torch.Tensor:
+    """The ``mode`` of every transition in the final checkpoint's replay memory."""
+    build, _ = utils
+    buffer = build.make_replay_buffer(cfg)
+    build.load_replay_buffer_state(buffer, load_checkpoint(run_dir / "checkpoint.pt")["buffer"])
+    return buffer[: len(buffer)]["mode"].reshape(-1)
+
+
+@pytest.mark.parametrize(
+    "replay, expected",
+    [
+        # fine-tuning: the replay is emptied at the task change, only the last task remains
+        ("fine_tuning", {1: FRAMES_PER_TASK}),
+        # perfect memory: every transition of the stream
+        ("perfect_memory", {0: FRAMES_PER_TASK, 1: FRAMES_PER_TASK}),
+    ],
+)
+def test_replay_after_the_task_change(recipe, utils, tmp_path, replay, expected):
+    cfg, run_dir, results = _run(recipe, tmp_path, ["algo=sac", f"continual.replay={replay}"])
+    modes = _replayed_modes(utils, cfg, run_dir)
+    assert {int(m): int((modes == m).sum()) for m in modes.unique()} == expected
+    assert results["continual"]["replay"] == replay
+    assert results["continual"]["memory_size"] == sum(expected.values())
+    assert results["continual"]["memory_fraction"] == sum(expected.values()) / 200
+    assert results["method"] == ("sac" if replay == "fine_tuning" else "sac+perfect_memory")
+
+
+@pytest.mark.parametrize("algo", ["sac", "sac_mer"])
+def test_reservoir_holds_a_bounded_sample_of_every_task(recipe, utils, tmp_path, algo):
+    cfg, run_dir, results = _run(
+        recipe,
+        tmp_path,
+        [f"algo={algo}", "continual.replay=reservoir", "continual.memory_size=60"],
+    )
+    modes = _replayed_modes(utils, cfg, run_dir)
+    assert modes.numel() == 60
+    # a uniform sample of 200 frames, 100 per task: both tasks are there
+    assert set(modes.tolist()) == {0, 1}
+    assert results["continual"] == {
+        "replay": "reservoir",
+        "memory_size": 60,
+        "memory_fraction": 0.3,
+        "reset_optimizer": False,
+        "reset_alpha": False,
+    }
+    # reservoir is sac_mer's own protocol (no suffix), the reservoir baseline for sac
+    assert results["method"] == {"sac": "sac+reservoir", "sac_mer": "sac_mer"}[algo]
+
+
+def test_task_change_resets_the_optimizer_and_alpha_when_asked(
+    recipe, utils, tmp_path, monkeypatch
+):
+    """At the task change the optimizer state is cleared and log(alpha) set back to
+    log(alpha_init); without the keys neither happens."""
+    _, updaters = utils
+    cleared = []  # optimizer state sizes just before each reset
+    original = updaters.PlainUpdater.reset_optimizer
+
+    def spy(self):
+        cleared.append(len(self.optimizer.state))
+        original(self)
+
+    monkeypatch.setattr(updaters.PlainUpdater, "reset_optimizer", spy)
+    base = [*TINY, "algo=sac", "loss.alpha_init=0.5", "logger.backend=none"]
+    log_alpha = {}
+    for name, keys in (
+        ("reset", ["continual.reset_optimizer=true", "continual.reset_alpha=true"]),
+        ("keep", []),
+    ):
+        run_dir = tmp_path / name
+        results = recipe.train(_compose([*base, *keys, f"run_dir={run_dir}"]), run_dir)
+        log_alpha[name] = float(load_checkpoint(run_dir / "checkpoint.pt")["loss"]["log_alpha"])
+        if name == "reset":
+            assert cleared and cleared[0] > 0  # once, and Adam had moments to forget
+            assert results["method"] == "sac+reset_optimizer+reset_alpha"
+    assert len(cleared) == 1  # not without the key
+    # reset: alpha trained on the last task only, so it is nearer its start than when kept
+    start = math.log(0.5)
+    assert abs(log_alpha["reset"] - start) < abs(log_alpha["keep"] - start)
+
+
+def test_optimizer_reset_clears_adam_state(utils):
+    build, updaters = utils
+    cfg = _compose([*TINY, "algo=sac"])
+    from torchrl_options.envs import make_hidden_mode_env
+
+    env = make_hidden_mode_env(["cartpole-balance"], seed=0)
+    agent = build.make_agent(cfg, env)
+    target = updaters.make_target_updater(cfg, agent.loss)
+    updater = updaters.PlainUpdater(agent.loss, target, cfg)
+    with torch.no_grad():
+        batch = env.rollout(40, agent.policy)
+    updater.update(batch.reshape(-1)[:32])
+    assert len(updater.optimizer.state) > 0
+    before = [p.detach().clone() for p in updater.params]
+    updater.reset_optimizer()
+    assert len(updater.optimizer.state) == 0
+    assert all(torch.equal(a, p) for a, p in zip(before, updater.params))  # parameters kept
+    updater.update(batch.reshape(-1)[:32])  # and the optimizer starts again
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["continual.replay=forever"], "continual.replay must be one of auto, fine_tuning"),
+        (["algo=sac_mer", "continual.replay=fine_tuning"], "replays memories of past tasks"),
+        (
+            ["algo=sac", "continual.replay=perfect_memory", "optim.buffer_size=150"],
+            "optim.buffer_size=150 is smaller; raise it to >= 200",
+        ),
+        (["continual.memory_size=0"], "continual.memory_size must be a positive integer"),
+        (["continual.reset_alpha=maybe"], "continual.reset_alpha must be true or false"),
+    ],
+)
+def test_bad_protocol_keys_are_config_errors(utils, overrides, message):
+    build, _ = utils
+    with pytest.raises(build.ConfigError, match=message):
+        build.validate_config(_compose([*TINY, *overrides]))
+
+
+@pytest.mark.parametrize(
+    "sequence, names",
+    [
+        ("default", ["cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup"]),
+        ("reversed_actuator", ["cartpole-balance", "cartpole-balance_reversed"]),
+        ("left_right", ["cartpole-park_left", "cartpole-park_right"]),
+    ],
+)
+def test_sequences_name_their_tasks_and_one_stream_length(utils, sequence, names):
+    build, _ = utils
+    cfg = _compose([f"sequence={sequence}"])
+    build.validate_config(cfg)
+    assert build.task_names(cfg) == names
+    assert build.sequence_name(cfg) == sequence
+    assert build.stream_frames(cfg) == 24_000  # equal budgets across the sequences
+    # tasks overridden on the command line are not that sequence any more
+    custom = _compose([f"sequence={sequence}", "env.tasks=[cartpole-swingup]"])
+    assert build.sequence_name(custom) == "custom:cartpole-swingup"
+
+
+def test_conflicting_reward_modes_pay_nothing_on_the_wrong_side():
+    """park_left and park_right: a cart parked at x = +0.5 earns (almost) no park_left reward."""
+    from torchrl_options.envs.reward_modes import REWARD_MODES
+
+    class Physics:  # the cartpole physics accessors the reward reads, at a chosen state
+        def __init__(self, x):
+            self.x = x
+
+        def pole_angle_cosine(self):
+            return torch.ones(1).numpy()
+
+        def cart_position(self):
+            return self.x
+
+        def control(self):
+            return torch.zeros(1).numpy()
+
+        def angular_vel(self):
+            return torch.zeros(1).numpy()
+
+    left = REWARD_MODES["cartpole"]["park_left"].function
+    right = REWARD_MODES["cartpole"]["park_right"].function
+    assert left(Physics(-0.5)) == pytest.approx(1.0) and right(Physics(0.5)) == pytest.approx(1.0)
+    assert left(Physics(-0.3)) == pytest.approx(1.0)  # inside the +-0.25 band
+    # gaussian tolerance, 0.1 at the margin (0.5) beyond the band: 0.1 ** (d / 0.5) ** 2
+    assert left(Physics(0.5)) == pytest.approx(0.1 ** (0.75 / 0.5) ** 2)  # 0.006: wrong side
+    assert right(Physics(-0.5)) == pytest.approx(0.1 ** (0.75 / 0.5) ** 2)
+    assert left(Physics(0.0)) == pytest.approx(0.1 ** (0.25 / 0.5) ** 2)  # 0.56 at the start
+
+
+def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
+    from torchrl_options.evaluation import ContinualDiagnostics
+
+    run_dir = tmp_path / "run"
+    overrides = [*TINY, "algo=soc_moe_mer", "logger.backend=none", f"run_dir={run_dir}"]
+    results = recipe.train(_compose(overrides), run_dir)
+    diagnostics = results["diagnostics"]
+    counts = diagnostics["option_usage"]["counts"]
+    assert [sum(row) for row in counts] == [FRAMES_PER_TASK, FRAMES_PER_TASK]
+    (layer,) = diagnostics["expert_usage"].values()
+    assert len(layer["usage"]) == 2  # one [gates, experts] table per task
+    assert diagnostics["grad_cosine"]["num_points"] > 0
+    for png in ("option_usage.png", "expert_usage_by_task.png", "grad_cosine.png"):
+        assert png in results["plots"] and (run_dir / png).stat().st_size > 0
+    # the checkpoint holds the same diagnostics (what a resumed run continues from)
+    restored = ContinualDiagnostics(results["tasks"], 2, task_boundaries=[FRAMES_PER_TASK])
+    restored.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["diagnostics"])
+    assert restored.to_dict() == diagnostics
