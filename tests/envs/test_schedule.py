@@ -67,3 +67,16 @@ def test_state_dict_round_trip_and_mismatch_raises():
     assert other.frames_done == 4 and other.current_mode == "b"
     with pytest.raises(ValueError, match="does not match"):
         ContinualSchedule([("a", 3), ("c", 2)]).load_state_dict(schedule.state_dict())
+
+
+def test_warns_only_for_frames_past_the_schedule(caplog):
+    """Exactly the scheduled frames (every run of the recipe) is silent; one more frame warns once."""
+    schedule = ContinualSchedule([("a", 3), ("b", 2)])
+    with caplog.at_level("WARNING", logger="torchrl_options.envs.schedule"):
+        schedule.advance(5)
+        assert schedule.finished and not caplog.records
+        schedule.advance(1)
+        schedule.advance(1)
+    assert [r.getMessage() for r in caplog.records] == [
+        "ContinualSchedule finished after 5 frames; staying on mode 'b'."
+    ]

@@ -211,3 +211,32 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
     restored = ContinualDiagnostics(results["tasks"], 2, task_boundaries=[FRAMES_PER_TASK])
     restored.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["diagnostics"])
     assert restored.to_dict() == diagnostics
+
+
+@pytest.mark.parametrize(
+    "label",
+    [
+        "sac",
+        "sac+perfect_memory",
+        "sac+reservoir",
+        "sac+oracle",
+        "sac+perfect_memory+oracle",
+        "sac_mer",
+        "soc_moe_mer",
+        "soc_moe_mer+modular",
+        "sac+reset_optimizer+reset_alpha",
+    ],
+)
+def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
+    """benchmarks/continual_sweep.py's run folder names are the ``method`` results.json gives."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "continual_sweep.py"
+    spec = importlib.util.spec_from_file_location("continual_sweep", path)
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    build, _ = utils
+    cfg = _compose(sweep.method_overrides(label))
+    build.validate_config(cfg)
+    assert build.method_label(cfg) == label

@@ -110,7 +110,9 @@ class ContinualSchedule:
             raise ValueError(f"frames must be >= 0, got {frames}.")
         before = self.stage_index
         self.frames_done += frames
-        if self.finished and not self._warned_finished:
+        # a run of exactly the schedule's frames ends on its last frame: only frames past it
+        # (more frames collected than scheduled) are worth a warning
+        if self.frames_done > self.total_frames and not self._warned_finished:
             self._warned_finished = True
             logger.warning(
                 "ContinualSchedule finished after %d frames; staying on mode %r.",
@@ -169,7 +171,7 @@ class ContinualSchedule:
                 f"Checkpoint schedule {state['stages']} does not match this schedule {self.stages}."
             )
         self.frames_done = int(state["frames_done"])
-        self._warned_finished = self.finished
+        self._warned_finished = self.frames_done > self.total_frames
 
     def __repr__(self) -> str:
         return (
