@@ -150,6 +150,24 @@ def test_forgetting_lower_is_better_for_the_probability_of_improvement(tmp_path)
     assert "forgetting ↓ (lower is better; P on −scores)" in markdown
 
 
+def test_confidence_reaches_every_interval(tmp_path):
+    """``compare_runs(confidence=0.5)``: narrower CIs than at 0.95, for every metric's mean."""
+    seeds = [(0.2, 0.1), (0.5, 0.3), (0.6, 0.0), (0.9, 0.4), (0.4, 0.2)]
+    _sweep(tmp_path / "runs", {"sac": seeds})
+    widths = {}
+    for confidence in (0.5, 0.95):
+        out = compare_runs(
+            [tmp_path / "runs"],
+            out_dir=tmp_path / str(confidence),
+            reps=REPS,
+            confidence=confidence,
+        )
+        metrics = out["sequences"]["-".join(TASKS)]["methods"]["sac"]["metrics"]
+        widths[confidence] = {k: m["mean_ci"][1] - m["mean_ci"][0] for k, m in metrics.items()}
+    for key in ("average_performance", "forgetting"):
+        assert widths[0.5][key] < widths[0.95][key], key
+
+
 def test_runs_are_grouped_by_sequence_then_method_with_the_fallback_labels(tmp_path, caplog):
     root = tmp_path / "results"
     for seed in range(2):  # benchmarks/results/<sequence>/<method>/seed<k>.json

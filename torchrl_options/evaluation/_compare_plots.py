@@ -137,7 +137,9 @@ def _normalized_curve(run: Mapping[str, Any], task: str) -> tuple[np.ndarray, np
     return points[:, 0], normalize_returns(points[:, 1], low, high)
 
 
-def _mean_band(values: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _mean_band(
+    values: np.ndarray, reps: int, seed: int, confidence: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Pointwise stratified-bootstrap CI of the mean over seeds (rows) of ``values``."""
     from rliable import library
 
@@ -145,7 +147,10 @@ def _mean_band(values: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np
 
     with seeded_global_numpy(seed):
         _, interval = library.get_interval_estimates(
-            {"curve": values}, lambda scores: np.mean(scores, axis=0), reps=reps
+            {"curve": values},
+            lambda scores: np.mean(scores, axis=0),
+            reps=reps,
+            confidence_interval_size=confidence,
         )
     return interval["curve"][0], interval["curve"][1]
 
@@ -158,10 +163,11 @@ def plot_comparison_curves(
     frames_per_task: int | None = None,
     reps: int = 2000,
     seed: int = 0,
+    confidence: float = 0.95,
     title: str | None = None,
 ) -> Path:
     """One panel per task: each method's normalised evaluation return, mean across seeds with a
-    shaded 95 % stratified-bootstrap CI (methods with one seed: the line only).
+    shaded stratified-bootstrap CI of ``confidence`` (methods with one seed: the line only).
 
     The seeds' curves are linearly interpolated onto a common grid spanning the frames that
     every seed of the method evaluated (no extrapolation). Returns are normalised by the
@@ -176,6 +182,7 @@ def plot_comparison_curves(
         frames_per_task: draws the task boundaries ``i * frames_per_task``, ``i = 1 .. N-1``.
         reps: bootstrap replications of the bands.
         seed: seed of the bootstrap.
+        confidence: coverage of the bands.
         title: figure title.
 
     Returns:
@@ -210,7 +217,7 @@ def plot_comparison_curves(
             color = f"C{number % 10}"
             axes.plot(grid, values.mean(axis=0), color=color, label=f"{method} (n={len(curves)})")
             if len(curves) >= 2:
-                low, high = _mean_band(values, reps, seed + number)
+                low, high = _mean_band(values, reps, seed + number, confidence)
                 axes.fill_between(grid, low, high, color=color, alpha=0.2, linewidth=0)
         if frames_per_task:
             for i in range(1, len(tasks)):
@@ -292,6 +299,7 @@ def plot_sequence(
     *,
     reps: int,
     seed: int,
+    confidence: float = 0.95,
 ) -> list[str]:
     """Every plot of one sequence's summary ``seq`` (``{method: [results, ...]}`` in ``runs``)
     under ``out_dir/<sequence>/``; returns their paths relative to ``out_dir``."""
@@ -321,7 +329,8 @@ def plot_sequence(
                 frames_per_task=seq["frames_per_task"],
                 reps=reps,
                 seed=seed,
-                title=f"{sequence}: evaluation return (mean, 95 % CI across seeds)",
+                confidence=confidence,
+                title=f"{sequence}: evaluation return (mean, {confidence:.0%} CI across seeds)",
             )
         )
     with warnings.catch_warnings():  # cells no seed evaluated stay NaN (blank)

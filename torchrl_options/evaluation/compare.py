@@ -334,7 +334,12 @@ def _memory(runs: list[RunResult]) -> str | None:
 
 
 def _summarize(
-    sequence: str, methods: dict[str, list[RunResult]], baseline: str | None, reps: int, seed: int
+    sequence: str,
+    methods: dict[str, list[RunResult]],
+    baseline: str | None,
+    reps: int,
+    seed: int,
+    confidence: float,
 ) -> dict[str, Any]:
     first = next(iter(methods.values()))[0]
     keys = [(k, label, higher) for k, label, higher in METRICS]
@@ -359,7 +364,10 @@ def _summarize(
         for key, _, higher in keys:
             scores = [_metric_scores(r, key) for r in methods[method]]
             estimate = interval_estimates(
-                scores, reps=reps, seed=_key_seed(seed, sequence, key, method)
+                scores,
+                reps=reps,
+                confidence=confidence,
+                seed=_key_seed(seed, sequence, key, method),
             )
             estimate["poi"] = None
             if has_baseline and method != baseline:
@@ -369,6 +377,7 @@ def _summarize(
                     base,
                     lower_is_better=not higher,
                     reps=reps,
+                    confidence=confidence,
                     seed=_key_seed(seed, sequence, key, method, "poi"),
                 )
             entry["metrics"][key] = estimate
@@ -455,10 +464,12 @@ def compare_runs(
     summary: dict[str, Any] = {"baseline": baseline, "reps": reps, "seed": seed}
     summary.update(confidence=confidence, sequences={})
     for sequence in sorted(groups):
-        seq = _summarize(sequence, groups[sequence], baseline, reps, seed)
+        seq = _summarize(sequence, groups[sequence], baseline, reps, seed, confidence)
         runs = {m: [r.results for r in groups[sequence][m]] for m in seq["methods"]}
         curve_seed = _key_seed(seed, sequence, "curves")
-        seq["plots"] = plot_sequence(sequence, seq, runs, out, reps=reps, seed=curve_seed)
+        seq["plots"] = plot_sequence(
+            sequence, seq, runs, out, reps=reps, seed=curve_seed, confidence=confidence
+        )
         summary["sequences"][sequence] = seq
     summary = _jsonable(summary)
     summary["outputs"] = {
