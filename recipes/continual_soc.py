@@ -133,6 +133,16 @@ def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
     return out
 
 
+def clean_expert_usage(agent, states, num_options: int) -> dict[str, torch.Tensor]:
+    """The experts each option's gate routes ``states`` to, without gate noise (eval mode):
+    every gate sees the same (at most 2048) states. ``{}`` when the actor has no MoE layer."""
+    sample = states[: min(states.shape[0], 2048)].clone()
+    sample["option"] = torch.arange(sample.shape[0], device=sample.device) % num_options
+    with torch.no_grad(), eval_mode(agent.networks["actor"]):
+        agent.networks["actor"](sample)
+    return moe_expert_usage(agent.networks["actor"])
+
+
 def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
     """Deterministic mean return per task (greedy option, mean action)."""
     return evaluate_modes(
@@ -248,19 +258,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         run_logger.log_scalars({f"eval/{k}": v for k, v in returns.items()}, step=frames)
         log.info("frame %d eval %s", frames, {k: round(v, 1) for k, v in returns.items()})
 
-    def record_task_expert_usage(newest, task: int) -> None:
-        """The experts each option's gate routes this task's newest states to (clean routing);
-        the newest batch, since a MER reservoir mixes every task seen."""
-        sample = newest[: min(newest.shape[0], 2048)].clone()
-        sample["option"] = torch.arange(sample.shape[0], device=sample.device) % int(
-            cfg.model.num_options
-        )  # every gate routes the same states
-        with torch.no_grad(), eval_mode(agent.networks["actor"]):
-            agent.networks["actor"](sample)
-        usage = moe_expert_usage(agent.networks["actor"])
-        if usage:  # plain soc has no MoE layer
-            diagnostics.record_expert_usage(task, usage)
-
     def task_change(next_task: int) -> None:
         """What ``continual.*`` does at a task change (Continual World's protocol)."""
         done = []
@@ -366,13 +363,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 scalars[f"experts/{name or 'moe'}/gate{gate}_max_share"] = float(row.max())
         run_logger.log_scalars(scalars, step=frames)
 
-        if frames % frames_per_task == 0 and flat.shape[0] and is_option_algo(cfg.algo):
-            record_task_expert_usage(flat, task_of(frames))
-        if frames >= state["next_eval"] or frames % frames_per_task == 0:
+        at_task_end = frames % frames_per_task == 0
+        if at_task_end and flat.shape[0] and is_option_algo(cfg.algo):
+            # this task's newest states: a MER reservoir mixes every task seen
+            usage = clean_expert_usage(agent, flat, int(cfg.model.num_options))
+            if usage:  # plain soc has no MoE layer
+                diagnostics.record_expert_usage(task_of(frames), usage)
+        if frames >= state["next_eval"] or at_task_end:
             evaluation_point(frames)
             while state["next_eval"] <= frames:
                 state["next_eval"] += int(cfg.eval.interval_frames)
-        if frames % frames_per_task == 0 and frames < total_frames:
+        if at_task_end and frames < total_frames:
             task_change(frames // frames_per_task)  # before the checkpoint: resume sees it done
         if frames >= state["next_ckpt"] or frames == total_frames:
             save_checkpoint(
@@ -451,14 +452,8 @@ def finish(
     run_logger.log_image("plots/learning_curves", curves_png, step)
     usage_png = None
     if len(buffer) and is_option_algo(cfg.algo):
-        sample = buffer[: min(len(buffer), 2048)].clone()
-        sample["option"] = torch.arange(sample.shape[0], device=sample.device) % int(
-            cfg.model.num_options
-        )
-        with torch.no_grad(), eval_mode(agent.networks["actor"]):  # clean (noise-free) routing
-            agent.networks["actor"](sample)
         usage_png = plot_expert_usage(
-            moe_expert_usage(agent.networks["actor"]),
+            clean_expert_usage(agent, buffer[: min(len(buffer), 2048)], int(cfg.model.num_options)),
             run_dir / "expert_usage.png",
             "expert usage per option",
         )

@@ -67,13 +67,16 @@ def uses_moe(cfg: DictConfig) -> bool:
     return "moe" in cfg.algo or bool(cfg.modular)
 
 
-def replay_kind(cfg: DictConfig) -> str:
-    """``continual.replay`` with ``auto`` resolved: ``reservoir`` for MER algos (their memory),
+def default_replay_kind(algo: str) -> str:
+    """What ``continual.replay=auto`` means: ``reservoir`` for MER algos (their memory),
     ``fine_tuning`` otherwise (Continual World's fine-tuning baseline)."""
+    return "reservoir" if uses_mer(algo) else "fine_tuning"
+
+
+def replay_kind(cfg: DictConfig) -> str:
+    """``continual.replay`` with ``auto`` resolved (:func:`default_replay_kind`)."""
     kind = str(cfg.continual.replay)
-    if kind == "auto":
-        return "reservoir" if uses_mer(cfg.algo) else "fine_tuning"
-    return kind
+    return default_replay_kind(cfg.algo) if kind == "auto" else kind
 
 
 def memory_capacity(cfg: DictConfig) -> int:
@@ -97,7 +100,7 @@ def method_label(cfg: DictConfig) -> str:
     parts = [str(cfg.algo)]
     if bool(cfg.modular):
         parts.append("modular")
-    if replay_kind(cfg) != replay_kind(OmegaConf.merge(cfg, {"continual": {"replay": "auto"}})):
+    if replay_kind(cfg) != default_replay_kind(cfg.algo):
         parts.append(replay_kind(cfg))
     if bool(cfg.env.observable_mode):
         parts.append("oracle")

@@ -167,7 +167,7 @@ def make_hidden_mode_env(
     """
     # checked here, not only in each worker: a ParallelEnv would fail at its first step
     check_positive_int("frame_skip", frame_skip)
-    check_time_limit(time_limit)
+    time_limit = check_time_limit(time_limit)  # a float for dm_control, as before
     modes = parse_modes(modes)
     if schedule is not None and not isinstance(schedule, ContinualSchedule):
         schedule = ContinualSchedule(schedule)
@@ -182,7 +182,8 @@ def make_hidden_mode_env(
         "observable_mode": observable_mode,
         "mode_key": mode_key,
     }
-    HiddenModeTransform(modes, **transform_kwargs)  # argument errors here, not in a worker
+    if num_workers > 1:  # argument errors here, not in a worker (one env builds it below)
+        HiddenModeTransform(modes, **transform_kwargs)
     create_env = functools.partial(
         _hidden_mode_worker, modes, transform_kwargs, frame_skip, time_limit, device
     )
