@@ -55,6 +55,7 @@ import tqdm
 from continual_soc_io import (
     RunLogger,
     buffer_fingerprint,
+    collector_checkpoint,
     continual_results,
     plot_expert_usage,
     record_episode_video,
@@ -92,7 +93,13 @@ from torchrl_options.checkpoint import (
     set_rng_states,
 )
 from torchrl_options.data import drop_non_finite
-from torchrl_options.envs import eval_mode, evaluate_modes
+from torchrl_options.envs import (
+    env_runtime_state,
+    eval_mode,
+    evaluate_modes,
+    load_collector_runtime_state,
+    load_env_runtime_state,
+)
 from torchrl_options.evaluation import (
     ContinualDiagnostics,
     plot_learning_curves,
@@ -220,7 +227,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         agent.policy.load_state_dict(checkpoint["policy"])
         updater.load_state_dict(checkpoint["updater"])
         load_replay_buffer_state(buffer, checkpoint["buffer"])  # onto the storage's device
-        set_rng_states(checkpoint["rng"])
+        if "eval_env" in checkpoint:  # the eval episodes' initial states come from its streams
+            load_env_runtime_state(eval_env, checkpoint["eval_env"])
         if "diagnostics" in checkpoint:  # checkpoints before the diagnostics have none
             diagnostics.load_state_dict(checkpoint["diagnostics"])
         resume_info = {
@@ -233,6 +241,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     collector = make_collector(
         cfg, agent.policy, start_frames=state["frames"], total_frames=total_frames
     )
+    if checkpoint is not None:
+        if "collector" in checkpoint:
+            # the episode in progress, its physics and the envs' random streams: the resumed
+            # run yields the batches the uninterrupted one would have (bit for bit on the CPU)
+            load_collector_runtime_state(collector, checkpoint["collector"])
+        else:
+            log.info(
+                "resume: the checkpoint has no collector state (multi-worker collectors keep "
+                "it in their workers), so new episodes start from new random streams"
+            )
+        set_rng_states(checkpoint["rng"])  # last: building the collector and envs draws from it
     progress = tqdm.tqdm(
         total=total_frames,
         initial=state["frames"],
@@ -278,7 +297,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         state["next_eval"] = int(cfg.eval.interval_frames)
 
     started = time.time()
-    consecutive_skips = 0
     for data in collector:
         frames_in_batch = data.numel()
         state["frames"] += frames_in_batch
@@ -310,16 +328,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 logs.append(updater.update(batch))  # the targets move inside
                 if float(logs[-1]["update_skipped"]):  # non-finite: not applied
                     state["skipped_updates"] = state.get("skipped_updates", 0) + 1
-                    consecutive_skips += 1
-                    if consecutive_skips >= int(cfg.optim.max_consecutive_skips):
+                    state["consecutive_skips"] = state.get("consecutive_skips", 0) + 1
+                    if state["consecutive_skips"] >= int(cfg.optim.max_consecutive_skips):
                         progress.close()  # the error line starts a line of its own
                         raise TrainingDiverged(
-                            f"{consecutive_skips} consecutive updates had a non-finite loss or "
+                            f"{state['consecutive_skips']} consecutive updates had a non-finite loss or "
                             f"gradient at frame {frames} and were skipped; the last good "
                             f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}"
                         )
                 else:
-                    consecutive_skips = 0
+                    state["consecutive_skips"] = 0
         if uses_mer(cfg.algo) and flat.shape[0]:
             buffer.extend(flat)  # after the meta-updates, as in Riemer et al. Algorithm 1
         if agent.selector is not None:
@@ -385,6 +403,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     "updater": updater.state_dict(),
                     "buffer": buffer.state_dict(),
                     "rng": get_rng_states(),
+                    "eval_env": env_runtime_state(eval_env),
+                    **collector_checkpoint(collector),
                     "diagnostics": diagnostics.state_dict(),
                     "config": OmegaConf.to_container(cfg, resolve=True),
                 },

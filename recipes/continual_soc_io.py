@@ -15,7 +15,18 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import CSVLogger, WandbLogger
 
+from torchrl_options.envs import collector_runtime_state
+
 logger = logging.getLogger(__name__)
+
+
+def collector_checkpoint(collector: Any) -> dict[str, Any]:
+    """``{"collector": runtime state}`` for a single-process collector; ``{}`` for the others
+    (multi-process, Ray and distributed collectors keep their envs in their workers)."""
+    try:
+        return {"collector": collector_runtime_state(collector)}
+    except NotImplementedError:
+        return {}
 
 
 def wandb_offline(cfg: DictConfig) -> bool:

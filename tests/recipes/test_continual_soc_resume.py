@@ -79,3 +79,37 @@ def test_a_damaged_checkpoint_on_resume_is_one_error_line_naming_it(finished_run
     assert len(errors) == 1 and f"checkpoint {ckpt} is damaged" in errors[0], out.stderr[-2000:]
     assert "checkpoint.pt.prev is intact" in errors[0]
     assert "Traceback" not in out.stderr
+
+
+class _Killed(BaseException):
+    """Stands for a kill right after a checkpoint (BaseException: nothing in train() catches it)."""
+
+
+@pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
+def test_a_run_killed_after_a_checkpoint_and_resumed_reproduces_the_uninterrupted_run(
+    recipe, tmp_path, monkeypatch, algo
+):
+    # max_episode_steps=35: the checkpoint at frame 150 falls in the middle of an episode of
+    # task 2, after updates, a task change (replay emptied / reservoir kept) and evaluations.
+    args = [*TINY, f"algo={algo}", "logger.backend=none", "env.max_episode_steps=35",
+            "checkpoint.interval_frames=50"]  # fmt: skip
+    whole_dir, killed_dir = tmp_path / "whole", tmp_path / "killed"
+    whole = recipe.train(_compose([f"run_dir={whole_dir}", *args]), whole_dir)
+
+    real_save = recipe.save_checkpoint
+
+    def save_then_die(path, state, **kwargs):
+        real_save(path, state, **kwargs)
+        if state["progress"]["frames"] == 150:
+            raise _Killed
+
+    monkeypatch.setattr(recipe, "save_checkpoint", save_then_die)
+    with pytest.raises(_Killed):
+        recipe.train(_compose([f"run_dir={killed_dir}", *args]), killed_dir)
+    monkeypatch.setattr(recipe, "save_checkpoint", real_save)
+    resumed = recipe.train(_compose([f"run_dir={killed_dir}", *args, "resume=true"]), killed_dir)
+
+    assert resumed["resumed_from_frames"] == 150
+    assert resumed["R_raw"] == whole["R_raw"]  # bit for bit (json floats round-trip exactly)
+    assert resumed["curves"] == whole["curves"]
+    assert resumed["final_returns"] == whole["final_returns"]

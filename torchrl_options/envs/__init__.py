@@ -15,6 +15,12 @@ from torchrl_options.envs.mode_chain import ModeChain, check_prior, check_transi
 from torchrl_options.envs.modes import Mode, available_tasks, parse_mode, parse_modes
 from torchrl_options.envs.physics import ModelDefaults, PhysicsChange
 from torchrl_options.envs.reward_modes import REWARD_MODES, RewardMode
+from torchrl_options.envs.runtime_state import (
+    collector_runtime_state,
+    env_runtime_state,
+    load_collector_runtime_state,
+    load_env_runtime_state,
+)
 from torchrl_options.envs.schedule import ContinualSchedule
 from torchrl_options.envs.task_switch import TaskSwitch
 
@@ -32,12 +38,16 @@ __all__ = [
     "available_tasks",
     "check_prior",
     "check_transition_matrix",
+    "collector_runtime_state",
     "env_fixed_mode",
     "env_mode_names",
+    "env_runtime_state",
     "episode_returns",
     "eval_mode",
     "evaluate_modes",
     "find_mode_transform",
+    "load_collector_runtime_state",
+    "load_env_runtime_state",
     "load_mode_state_dict",
     "make_dm_control_env",
     "make_hidden_mode_env",

@@ -1,0 +1,106 @@
+"""The runtime state of a running env and collector: saved, loaded with weights_only=True, and
+continued bit for bit in a twin built with another seed."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import SerialEnv
+from torchrl.envs.utils import step_mdp
+
+from torchrl_options.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_options.envs import (
+    ContinualSchedule,
+    collector_runtime_state,
+    env_runtime_state,
+    load_collector_runtime_state,
+    load_env_runtime_state,
+    make_hidden_mode_env,
+)
+
+# a physics mode (motor reversed) and a reward mode: both change what the next steps give
+MODES = [
+    "cartpole-balance",
+    {"base": "cartpole-balance", "actuator_gear_scale": -1.0, "name": "reversed"},
+    "cartpole-park_right",
+]
+
+
+def _env(seed: int, schedule: bool = False):
+    stages = ContinualSchedule([(0, 20), (1, 20), (2, 40)]) if schedule else None
+    return make_hidden_mode_env(MODES, seed=seed, max_episode_steps=15, schedule=stages)
+
+
+def _continue(env, carrier, steps=60, seed=1):
+    torch.manual_seed(seed)  # the random actions
+    return env.rollout(steps, auto_reset=False, tensordict=carrier.clone(),
+                       break_when_any_done=False)  # fmt: skip
+
+
+def _round_trip(state, tmp_path):
+    save_checkpoint(tmp_path / "state.pt", {"state": state})
+    return load_checkpoint(tmp_path / "state.pt")["state"]  # weights_only=True
+
+
+@pytest.mark.parametrize("schedule", [False, True])
+def test_a_twin_loaded_with_the_state_continues_bit_for_bit(tmp_path, schedule):
+    env = _env(0, schedule)
+    torch.manual_seed(0)
+    lived = env.rollout(27, break_when_any_done=False)  # one episode end, mid-episode now
+    carrier = step_mdp(lived[-1])
+    state = _round_trip(env_runtime_state(env), tmp_path)
+    ahead = _continue(env, carrier)  # crosses episode ends (and, scheduled, a mode switch)
+    if schedule:
+        assert ahead["mode"].unique().numel() == 2
+
+    twin = _env(7, schedule)
+    twin.rollout(4)  # somewhere else entirely
+    load_env_runtime_state(twin, state)
+    again = _continue(twin, carrier)
+    assert (again == ahead).all()
+
+    stranger = _env(7, schedule)  # the same without the state: the check can fail
+    stranger.rollout(4)
+    assert not (_continue(stranger, carrier) == ahead).all()
+
+
+def test_a_collector_restored_from_its_state_yields_the_same_batches():
+    def make(seed):
+        return Collector(_env(seed, schedule=True), None, frames_per_batch=10, total_frames=40)
+
+    collector = make(0)
+    torch.manual_seed(0)
+    iterator = iter(collector)
+    next(iterator)
+    state = collector_runtime_state(collector)
+    rng = torch.get_rng_state()
+    expected = [next(iterator) for _ in range(3)]
+    collector.shutdown()
+
+    twin = make(3)
+    load_collector_runtime_state(twin, state)
+    torch.set_rng_state(rng)
+    twin_iterator = iter(twin)
+    got = [next(twin_iterator) for _ in range(3)]
+    twin.shutdown()
+    for a, b in zip(got, expected):
+        assert (a.exclude("collector") == b.exclude("collector")).all()
+
+
+def test_batched_envs_and_other_collectors_are_refused_by_name():
+    batched = SerialEnv(2, lambda: _env(0))
+    with pytest.raises(NotImplementedError, match="SerialEnv"):
+        env_runtime_state(batched)
+    with pytest.raises(NotImplementedError, match="single-process torchrl Collector"):
+        collector_runtime_state(object())
+
+
+def test_an_env_of_another_build_is_refused():
+    state = env_runtime_state(_env(0))
+    two_tasks = make_hidden_mode_env(["cartpole-balance", "cartpole-swingup"], seed=0)
+    with pytest.raises(ValueError, match="holds 1 dm_control environments, the env 2"):
+        load_env_runtime_state(two_tasks, state)  # two dm_control tasks: two environments
+    other = make_hidden_mode_env(["walker-walk"], seed=0)
+    with pytest.raises(ValueError, match="not built as the saved one"):
+        load_env_runtime_state(other, {**state, "transforms": {}})  # another model's state size
