@@ -114,11 +114,14 @@ def make_batch(batch: int, n_obs: int, n_act: int, n_opt: int) -> TensorDict:
     )
 
 
-def make_modular(n_obs: int, n_act: int, n_opt: int, width: int) -> SoftOptionCriticLoss:
+def make_modular(
+    n_obs: int, n_act: int, n_opt: int, width: int, dispatch: str = "auto"
+) -> SoftOptionCriticLoss:
     spec = Bounded(-1.0, 1.0, (n_act,))
     heads = make_modular_option_heads(
-        n_obs, spec, n_opt, num_cells=width, num_experts=16, k=2, expert_hidden=64
-    )
+        n_obs, spec, n_opt, num_cells=width, num_experts=16, k=2, expert_hidden=64,
+        moe_kwargs={"dispatch": dispatch},
+    )  # fmt: skip
     return SoftOptionCriticLoss(
         heads.actor,
         make_intra_option_critic(n_obs, spec, n_opt, num_cells=width),
@@ -207,6 +210,8 @@ def main() -> None:
         "SOC+MoE": (lambda: make_soc(n_obs, n_act, n_opt, w, d, moe=True), batch_n, False),
         "SOC+MoE+MER": (lambda: make_soc(n_obs, n_act, n_opt, w, d, moe=True), batch_n, True),
         "modular": (lambda: make_modular(n_obs, n_act, n_opt, w), batch_n, False),
+        # the per-sample weight gathers that dispatch="auto" replaces at K=16
+        "modular-sparse": (lambda: make_modular(n_obs, n_act, n_opt, w, "sparse"), batch_n, False),
     }
     names = [n for n in builders if not args.only or n in args.only.split(",")]
     runners = {}

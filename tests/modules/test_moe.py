@@ -91,6 +91,45 @@ def test_sparse_and_dense_dispatch_agree(gate):
     torch.testing.assert_close(moe(x), sparse, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("gate", ["topk", "product_key"])
+def test_dense_dispatch_gives_the_sparse_gradients(gate):
+    # unselected experts get exact zeros either way; the rest agree to float rounding
+    grads = {}
+    for dispatch in ("sparse", "dense"):
+        torch.manual_seed(0)
+        moe = _make(gate, num_experts=16).eval()
+        moe.dispatch = dispatch
+        torch.manual_seed(1)
+        moe(torch.randn(10, 5)).square().sum().backward()
+        # (the gate's noise weights are unused in eval mode: no gradient in either)
+        grads[dispatch] = {n: p.grad for n, p in moe.named_parameters() if p.grad is not None}
+    assert grads["dense"].keys() == grads["sparse"].keys()
+    for name, grad in grads["sparse"].items():
+        torch.testing.assert_close(grads["dense"][name], grad, rtol=1e-5, atol=1e-6)
+        assert ((grads["dense"][name] == 0) == (grad == 0)).all() or "gate" in name, name
+
+
+@pytest.mark.parametrize(
+    "num_experts, sparse_grad, expected",
+    [(16, False, "dense"), (64, False, "dense"), (65, False, "sparse"), (16, True, "sparse")],
+)
+def test_auto_dispatch_runs_every_expert_only_where_that_is_faster(
+    num_experts, sparse_grad, expected
+):
+    moe = MixtureOfExperts(5, 3, num_experts, 2, dispatch="auto", sparse_grad=sparse_grad)
+    assert moe.dispatch == expected
+
+
+def test_the_modular_network_dispatches_automatically_unless_told():
+    from torchrl_options.modules import ModularOptionCritic
+
+    auto = ModularOptionCritic(5, 1, 2, num_cells=8, num_experts=16)
+    assert {m.dispatch for m in auto.moe_layers()} == {"dense"}
+    told = ModularOptionCritic(5, 1, 2, num_cells=8, num_experts=16,
+                               moe_kwargs={"dispatch": "sparse"})  # fmt: skip
+    assert {m.dispatch for m in told.moe_layers()} == {"sparse"}
+
+
 @pytest.mark.parametrize("gate", GATES)
 def test_gradients_reach_selected_experts_and_every_gate(gate):
     num_gates = 3

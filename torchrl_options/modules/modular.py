@@ -125,7 +125,9 @@ class ModularOptionCritic(nn.Module):
         k: experts per sample (``None``: dense softmax gates). Defaults to 2.
         expert_hidden: hidden width inside each expert. Defaults to ``num_cells``.
         noisy_gating: noisy top-k in training mode. Defaults to ``True``.
-        moe_kwargs: extra :class:`MixtureOfExperts` arguments.
+        moe_kwargs: extra :class:`MixtureOfExperts` arguments. ``dispatch`` defaults to
+            ``"auto"`` here (dense up to 64 experts: a modular update at K=16 is 3.5x faster
+            than with per-sample weight gathers, most of them under the critics' vmap).
 
     Attributes:
         banks: ``{"shared": layers}`` (``"components"``), ``{component: layers}`` (``"options"``)
@@ -191,7 +193,7 @@ class ModularOptionCritic(nn.Module):
                     hidden_features=expert_hidden or num_cells,
                     num_gates=num_gates,
                     noisy_gating=noisy_gating,
-                    **(moe_kwargs or {}),
+                    **{"dispatch": "auto", **(moe_kwargs or {})},
                 )
                 for fan_in, fan_out in zip(widths[:-1], widths[1:])
             )

@@ -23,6 +23,9 @@ __all__ = ["MixtureOfExperts", "moe_balancing_loss", "moe_expert_usage"]
 
 logger = logging.getLogger(__name__)
 
+#: ``dispatch="auto"`` runs every expert up to this many (benchmarks/moe_scaling.py crossover).
+DENSE_DISPATCH_MAX_EXPERTS = 64
+
 GateKind = Literal["softmax", "topk", "product_key"]
 
 
@@ -55,9 +58,12 @@ class MixtureOfExperts(nn.Module):
             ``"product_key"`` (noisy top-k over product keys, ``O(sqrt(K))``: use it for
             thousands of experts, together with ``sparse_grad=True``).
         noisy_gating: noisy top-k in training mode. Defaults to ``True``.
-        dispatch: ``"sparse"`` runs only the selected experts; ``"dense"`` runs every expert and
-            weights them (exact same output, for checks and small ``K``). The softmax gate is
-            always dense.
+        dispatch: ``"sparse"`` runs only the selected experts (their weights gathered per
+            sample); ``"dense"`` runs every expert and weights them (the same output up to float
+            rounding); ``"auto"``: dense for ``num_experts <= 64`` without ``sparse_grad``,
+            where it is measured faster (``benchmarks/moe_scaling.py``: 5x at K=8, 1.2x at
+            K=64 on the CPU; 3.5x for a modular option critic's update at K=16), sparse
+            otherwise. The softmax gate is always dense. Defaults to ``"sparse"``.
         sparse_grad: sparse expert gradients (see :class:`ExpertBank`). Defaults to ``False``.
         activation_class: expert hidden activation. Defaults to ``nn.ReLU``.
         importance_weight, load_weight: weights of the balancing loss terms.
@@ -96,7 +102,7 @@ class MixtureOfExperts(nn.Module):
         gate_in_features: int | None = None,
         gate: GateKind | None = None,
         noisy_gating: bool = True,
-        dispatch: Literal["sparse", "dense"] = "sparse",
+        dispatch: Literal["sparse", "dense", "auto"] = "sparse",
         sparse_grad: bool = False,
         activation_class: type[nn.Module] = nn.ReLU,
         importance_weight: float = 1.0,
@@ -121,8 +127,11 @@ class MixtureOfExperts(nn.Module):
             raise ValueError(
                 f"gate={gate!r} needs k in [1, num_experts={num_experts}], got k=None."
             )
-        if dispatch not in ("sparse", "dense"):
-            raise ValueError(f"dispatch must be 'sparse' or 'dense', got {dispatch!r}.")
+        if dispatch not in ("sparse", "dense", "auto"):
+            raise ValueError(f"dispatch must be 'sparse', 'dense' or 'auto', got {dispatch!r}.")
+        if dispatch == "auto":
+            small = num_experts <= DENSE_DISPATCH_MAX_EXPERTS and not sparse_grad
+            dispatch = "dense" if small else "sparse"
         self.in_features = in_features
         self.out_features = out_features
         self.num_experts = num_experts
