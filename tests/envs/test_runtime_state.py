@@ -67,12 +67,12 @@ def test_a_twin_loaded_with_the_state_continues_bit_for_bit(tmp_path, schedule):
 
 def test_a_collector_restored_from_its_state_yields_the_same_batches():
     def make(seed):
-        return Collector(_env(seed, schedule=True), None, frames_per_batch=10, total_frames=40)
+        return Collector(_env(seed, schedule=True), None, frames_per_batch=10, total_frames=50)
 
     collector = make(0)
     torch.manual_seed(0)
     iterator = iter(collector)
-    next(iterator)
+    next(iterator), next(iterator)  # past an episode end (15 steps): a second trajectory id
     state = collector_runtime_state(collector)
     rng = torch.get_rng_state()
     expected = [next(iterator) for _ in range(3)]
@@ -85,7 +85,7 @@ def test_a_collector_restored_from_its_state_yields_the_same_batches():
     got = [next(twin_iterator) for _ in range(3)]
     twin.shutdown()
     for a, b in zip(got, expected):
-        assert (a.exclude("collector") == b.exclude("collector")).all()
+        assert (a == b).all()  # trajectory ids included
 
 
 def test_batched_envs_and_other_collectors_are_refused_by_name():

@@ -201,13 +201,16 @@ def collector_runtime_state(collector: Any) -> dict[str, Any]:
         )
     from torchrl_options.checkpoint import to_weights_only
 
-    return {
+    state = {
         # TorchRL keeps the carried tensordict in a private attribute and has no public API
         # for it (its Collector.load_state_dict starts a fresh trajectory instead).
         "carrier": to_weights_only(carrier),
         "batch_size": torch.Size(carrier.batch_size),
         "env": env_runtime_state(collector.env),
     }
+    if getattr(collector, "track_traj_ids", False):  # the next trajectory ids (public state)
+        state["traj_pool"] = collector.state_dict()["traj_pool"]
+    return state
 
 
 def load_collector_runtime_state(collector: Any, state: dict[str, Any]) -> None:
@@ -233,3 +236,5 @@ def load_collector_runtime_state(collector: Any, state: dict[str, Any]) -> None:
             "was not built as the saved one."
         )
     collector._carrier = carrier.to(old.device) if old.device is not None else carrier
+    if "traj_pool" in state and getattr(collector, "track_traj_ids", False):
+        collector._traj_pool.load_state_dict(state["traj_pool"])
