@@ -202,9 +202,15 @@ def _verify(path: Path) -> str | None:
 
 
 def get_rng_states() -> dict[str, Any]:
-    """The states of Python's, numpy's and torch's global generators, weights_only-safe."""
+    """The states of Python's, numpy's and torch's global generators (and CUDA's, once CUDA is
+    initialised), weights_only-safe."""
     np_state = np.random.get_state()
+    cuda = {}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        # action sampling, gate noise and replay sampling draw from it on a CUDA device
+        cuda = {"cuda": torch.cuda.get_rng_state_all()}
     return {
+        **cuda,
         "python": _tuple_to_lists(random.getstate()),
         "numpy": {
             "name": np_state[0],
@@ -232,6 +238,8 @@ def set_rng_states(states: Mapping[str, Any]) -> None:
         )
     )
     torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
 
 
 def _tuple_to_lists(state: tuple) -> list:

@@ -65,7 +65,21 @@ def test_a_twin_loaded_with_the_state_continues_bit_for_bit(tmp_path, schedule):
     assert not (_continue(stranger, carrier) == ahead).all()
 
 
-def test_a_collector_restored_from_its_state_yields_the_same_batches():
+@pytest.mark.parametrize("task", ["reacher-easy", "point_mass-hard"])
+def test_targets_that_a_task_draws_at_reset_are_restored(tmp_path, task):
+    # reacher places its target (geom_pos), point_mass-hard its gains (wrap_prm) in mjModel
+    env = make_hidden_mode_env([task], seed=0, max_episode_steps=20)
+    torch.manual_seed(0)
+    carrier = step_mdp(env.rollout(5)[-1])
+    state = _round_trip(env_runtime_state(env), tmp_path)
+    ahead = _continue(env, carrier, steps=30)  # and one reset: the next target from the stream
+    twin = make_hidden_mode_env([task], seed=9, max_episode_steps=20)
+    twin.rollout(3)
+    load_env_runtime_state(twin, state)
+    assert (_continue(twin, carrier, steps=30) == ahead).all()
+
+
+def test_a_collector_restored_from_its_state_yields_the_same_batches(tmp_path):
     def make(seed):
         return Collector(_env(seed, schedule=True), None, frames_per_batch=10, total_frames=50)
 
@@ -73,7 +87,7 @@ def test_a_collector_restored_from_its_state_yields_the_same_batches():
     torch.manual_seed(0)
     iterator = iter(collector)
     next(iterator), next(iterator)  # past an episode end (15 steps): a second trajectory id
-    state = collector_runtime_state(collector)
+    state = _round_trip(collector_runtime_state(collector), tmp_path)
     rng = torch.get_rng_state()
     expected = [next(iterator) for _ in range(3)]
     collector.shutdown()
@@ -102,5 +116,9 @@ def test_an_env_of_another_build_is_refused():
     with pytest.raises(ValueError, match="holds 1 dm_control environments, the env 2"):
         load_env_runtime_state(two_tasks, state)  # two dm_control tasks: two environments
     other = make_hidden_mode_env(["walker-walk"], seed=0)
-    with pytest.raises(ValueError, match="not built as the saved one"):
-        load_env_runtime_state(other, {**state, "transforms": {}})  # another model's state size
+    with pytest.raises(ValueError, match="saved physics state has"):  # another model
+        load_env_runtime_state(
+            other, {**state, "transforms": env_runtime_state(other)["transforms"]}
+        )
+    with pytest.raises(ValueError, match="only one of the saved env and this one has transforms"):
+        load_env_runtime_state(other, {**state, "transforms": {}})

@@ -109,6 +109,18 @@ def test_dense_dispatch_gives_the_sparse_gradients(gate):
         assert ((grads["dense"][name] == 0) == (grad == 0)).all() or "gate" in name, name
 
 
+def test_a_non_finite_unselected_expert_does_not_reach_the_dense_output():
+    moe = _make("topk", num_experts=16).eval()
+    x = torch.randn(3, 5)  # 6 routing slots: some of the 16 experts are unused
+    used = set(moe.gate(x, torch.zeros(3, dtype=torch.long)).indices.reshape(-1).tolist())
+    unused = next(e for e in range(16) if e not in used)
+    with torch.no_grad():
+        moe.experts.bias2[unused] = float("inf")
+    for dispatch in ("sparse", "dense"):
+        moe.dispatch = dispatch
+        assert torch.isfinite(moe(x)).all(), dispatch
+
+
 @pytest.mark.parametrize(
     "num_experts, sparse_grad, expected",
     [(16, False, "dense"), (64, False, "dense"), (65, False, "sparse"), (16, True, "sparse")],

@@ -4,14 +4,17 @@ TorchRL's ``EnvBase.state_dict`` holds transform buffers only, and its ``Collect
 notes that "runtime environment state is not generally serializable": a resumed run therefore
 starts new episodes from new random streams and cannot reproduce the uninterrupted run. For the
 envs this package builds (a ``DMControlEnv``, possibly holding a
-:class:`~torchrl_options.envs.task_switch.TaskSwitch`, under any transforms) the runtime state
-is small and known:
+:class:`~torchrl_options.envs.task_switch.TaskSwitch`, under its standard transforms) the
+runtime state is small and known:
 
 - every dm_control ``Environment``: MuJoCo's full integration state (``mj_getState`` with
   ``mjSTATE_INTEGRATION``: ``qpos``, ``qvel``, actuator state, the constraint solver's warm
-  start, controls, applied forces, time), its step counter and whether its next step resets,
-  and the task's ``numpy.random.RandomState`` (the initial states of the coming episodes);
+  start, controls, applied forces, time), the model arrays that tasks randomise at reset
+  (targets, goals, terrain), its step counter and whether its next step resets, and the task's
+  ``numpy.random.RandomState`` (the initial states of the coming episodes);
 - the transforms' ``state_dict`` (the hidden mode, its chain's generator, the schedule).
+  Transforms that keep state outside their ``state_dict`` (or create their buffers lazily, as
+  ``CatFrames`` does) are not covered.
 
 :func:`env_runtime_state` returns that state in a ``torch.load(weights_only=True)``-safe form,
 :func:`load_env_runtime_state` writes it into an env built the same way. The state a
@@ -37,6 +40,14 @@ __all__ = [
 ]
 
 _FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+# mjModel arrays that dm_control tasks write in initialize_episode (targets, goals, terrain:
+# reacher and fish geom_pos, finger site_pos/size, swimmer light_pos, manipulator and stacker
+# body_pos/quat, point_mass-hard wrap_prm, quadruped hfield_data, target colours), which
+# mj_getState does not hold.
+_MODEL_FIELDS = (
+    "body_pos", "body_quat", "geom_pos", "geom_quat", "geom_size", "geom_rgba", "site_pos",
+    "site_quat", "site_size", "site_rgba", "light_pos", "light_dir", "wrap_prm", "hfield_data",
+)  # fmt: skip
 
 
 def random_state_to_dict(random: np.random.RandomState) -> dict[str, Any]:
@@ -89,22 +100,33 @@ def _dm_control_envs(env: EnvBase) -> list[Any]:
     )
 
 
-def _physics_state(physics: Any) -> torch.Tensor:
+def _physics_state(physics: Any) -> dict[str, torch.Tensor]:
     model, data = physics.model.ptr, physics.data.ptr
     out = np.empty(mujoco.mj_stateSize(model, _FULL_STATE), dtype=np.float64)
     mujoco.mj_getState(model, data, out, _FULL_STATE)
-    return torch.from_numpy(out)
+    fields = {name: torch.from_numpy(getattr(model, name).copy()) for name in _MODEL_FIELDS}
+    return {"data": torch.from_numpy(out), "model": fields}
 
 
-def _set_physics_state(physics: Any, state: torch.Tensor) -> None:
+def _set_physics_state(physics: Any, state: dict[str, Any]) -> None:
     model, data = physics.model.ptr, physics.data.ptr
     expected = mujoco.mj_stateSize(model, _FULL_STATE)
-    if state.numel() != expected:
+    saved = state["data"]
+    if saved.numel() != expected:
         raise ValueError(
-            f"load_env_runtime_state: the saved physics state has {state.numel()} numbers, this "
+            f"load_env_runtime_state: the saved physics state has {saved.numel()} numbers, this "
             f"model's has {expected}: the env was not built as the saved one."
         )
-    mujoco.mj_setState(model, data, state.numpy().astype(np.float64), _FULL_STATE)
+    for name, value in state["model"].items():  # after the transforms' physics changes
+        target = getattr(model, name)
+        if tuple(target.shape) != tuple(value.shape):
+            raise ValueError(
+                f"load_env_runtime_state: the saved model's {name} has shape "
+                f"{tuple(value.shape)}, this model's {tuple(target.shape)}: the env was not "
+                "built as the saved one."
+            )
+        target[...] = value.numpy()
+    mujoco.mj_setState(model, data, saved.numpy().astype(np.float64), _FULL_STATE)
     # Derived quantities (positions of bodies, sensors) as the last step left them: dm_control's
     # legacy step relies on them being up to date, and they are functions of the state above.
     mujoco.mj_forward(model, data)
@@ -146,7 +168,7 @@ def env_runtime_state(env: EnvBase) -> dict[str, Any]:
         }
         for dm_env in _dm_control_envs(base)
     ]
-    transforms = {} if transform is None else dict(transform.state_dict())
+    transforms = {} if transform is None else transform.state_dict()  # keeps its _metadata
     return {"dm_control": envs, "transforms": transforms}
 
 
@@ -168,7 +190,14 @@ def load_env_runtime_state(env: EnvBase, state: dict[str, Any]) -> None:
             f"load_env_runtime_state: the state holds {len(saved)} dm_control environments, "
             f"the env {len(dm_envs)}: the env was not built as the saved one."
         )
-    if transform is not None and state["transforms"]:
+    has_saved = bool(state["transforms"])
+    has_here = transform is not None and len(transform.state_dict()) > 0
+    if has_saved != has_here:
+        raise ValueError(
+            "load_env_runtime_state: only one of the saved env and this one has transforms with "
+            "state: the env was not built as the saved one."
+        )
+    if has_saved:
         transform.load_state_dict(state["transforms"])
     for dm_env, env_state in zip(dm_envs, saved):
         _set_physics_state(dm_env.physics, env_state["physics"])
@@ -235,6 +264,11 @@ def load_collector_runtime_state(collector: Any, state: dict[str, Any]) -> None:
             f"{sorted(map(str, missing))}, which this collector's env resets: the collector "
             "was not built as the saved one."
         )
-    collector._carrier = carrier.to(old.device) if old.device is not None else carrier
+    if old.device is not None:
+        carrier = carrier.to(old.device)
+    else:  # a carrier without a device (policy and env on different devices): leaf by leaf
+        for key in old.keys(True, True):
+            carrier.set(key, carrier.get(key).to(old.get(key).device))
+    collector._carrier = carrier
     if "traj_pool" in state and getattr(collector, "track_traj_ids", False):
         collector._traj_pool.load_state_dict(state["traj_pool"])

@@ -260,7 +260,11 @@ class MixtureOfExperts(nn.Module):
         elif self.dispatch == "dense":
             full = torch.zeros_like(flat_x[:, :1]).expand(-1, self.num_experts)
             full = full.scatter(-1, routing.indices, routing.weights)
-            out = torch.einsum("ne,neo->no", full, self.experts.forward_all(flat_x))
+            selected = torch.zeros_like(full, dtype=torch.bool).scatter(-1, routing.indices, True)
+            # unselected experts' outputs zeroed, not multiplied by 0: an inf or NaN there must
+            # not reach the output (nor, through 0 * inf, every gradient), as in sparse dispatch
+            every = self.experts.forward_all(flat_x).masked_fill(~selected.unsqueeze(-1), 0.0)
+            out = torch.einsum("ne,neo->no", full, every)
         else:
             selected = self.experts.forward_selected(flat_x, routing.indices)  # [N, k, out]
             out = torch.bmm(routing.weights.unsqueeze(1), selected).squeeze(1)
