@@ -144,20 +144,22 @@ def test_bad_protocol_keys_are_config_errors(utils, overrides, message):
 
 
 @pytest.mark.parametrize(
-    "sequence, names",
+    "sequence, names, stream",
     [
-        ("default", ["cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup"]),
-        ("reversed_actuator", ["cartpole-balance", "cartpole-balance_reversed"]),
-        ("left_right", ["cartpole-park_left", "cartpole-park_right"]),
+        ("default", ["cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup"], 24_000),
+        ("reversed_actuator", ["cartpole-balance", "cartpole-balance_reversed"], 24_000),
+        ("left_right", ["cartpole-park_left", "cartpole-park_right"], 40_000),
+        ("reach_left_right", ["point_mass-reach_left", "point_mass-reach_right"], 24_000),
+        ("balance_hang", ["cartpole-balance", "cartpole-hang"], 24_000),
     ],
 )
-def test_sequences_name_their_tasks_and_one_stream_length(utils, sequence, names):
+def test_sequences_name_their_tasks_and_stream_length(utils, sequence, names, stream):
     build, _ = utils
     cfg = _compose([f"sequence={sequence}"])
     build.validate_config(cfg)
     assert build.task_names(cfg) == names
     assert build.sequence_name(cfg) == sequence
-    assert build.stream_frames(cfg) == 24_000  # equal budgets across the sequences
+    assert build.stream_frames(cfg) == stream  # every method of a sequence gets this budget
     # tasks overridden on the command line are not that sequence any more
     custom = _compose([f"sequence={sequence}", "env.tasks=[cartpole-swingup]"])
     assert build.sequence_name(custom) == "custom:cartpole-swingup"

@@ -78,16 +78,28 @@ def _hopper_hop_backward(physics: Any) -> float:
     return float(standing * hopping)
 
 
-def _cartpole_balanced(physics: Any) -> float:
-    # cartpole.Balance._get_reward (smooth) without its centring term.
-    upright = (physics.pole_angle_cosine() + 1) / 2
+def _cartpole_still(physics: Any) -> float:
+    # cartpole.Balance._get_reward's small-control and small-velocity factors.
     small_control = rewards.tolerance(
         physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic"
     )[0]
     small_control = (4 + small_control) / 5
     small_velocity = rewards.tolerance(physics.angular_vel(), margin=5).min()
     small_velocity = (1 + small_velocity) / 2
-    return float(upright.mean() * small_control * small_velocity)
+    return float(small_control * small_velocity)
+
+
+def _cartpole_balanced(physics: Any) -> float:
+    # cartpole.Balance._get_reward (smooth) without its centring term.
+    upright = (physics.pole_angle_cosine() + 1) / 2
+    return float(upright.mean() * _cartpole_still(physics))
+
+
+def _cartpole_hanging(physics: Any) -> float:
+    # _cartpole_balanced with the pole's target turned upside down: hanging still earns 1,
+    # upright 0.
+    hanging = (1 - physics.pole_angle_cosine()) / 2
+    return float(hanging.mean() * _cartpole_still(physics))
 
 
 def _cartpole_offset(target_position: float) -> Callable[[Any], float]:
@@ -113,6 +125,23 @@ def _cartpole_park(target_position: float) -> Callable[[Any], float]:
     return reward
 
 
+def _point_mass_reach(target_x: float) -> Callable[[Any], float]:
+    # point_mass.PointMass.get_reward with the target moved to (target_x, 0) and a wider margin
+    # (gaussian, 0.1 at 0.3 beyond a 0.03 radius) so that the reward is dense: a mass resting on
+    # the other target (0.3 away) earns 0.16, one halfway earns 0.69 -- conflicting rewards with
+    # a compromise in between.
+    def reward(physics: Any) -> float:
+        position = physics.named.data.geom_xpos["pointmass", :2]
+        distance = float(((position[0] - target_x) ** 2 + position[1] ** 2) ** 0.5)
+        near_target = rewards.tolerance(distance, bounds=(0.0, 0.03), margin=0.3)
+        control = rewards.tolerance(
+            physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic"
+        ).mean()
+        return float(near_target * (4 + control) / 5)
+
+    return reward
+
+
 #: ``{domain: {reward_mode_name: RewardMode}}``; a string ``"domain-name"`` selects one.
 REWARD_MODES: dict[str, dict[str, RewardMode]] = {
     "cheetah": {
@@ -126,10 +155,15 @@ REWARD_MODES: dict[str, dict[str, RewardMode]] = {
         "hop_backward": RewardMode("hop", _hopper_hop_backward, "hop in -x at >= 2 m/s"),
     },
     "cartpole": {
+        "hang": RewardMode("balance", _cartpole_hanging, "keep the pole hanging down, still"),
         "balance_left": RewardMode("balance", _cartpole_offset(-1.0), "balance at x = -1"),
         "balance_right": RewardMode("balance", _cartpole_offset(1.0), "balance at x = +1"),
         "park_left": RewardMode("balance", _cartpole_park(-0.5), "balance parked at x = -0.5"),
         "park_right": RewardMode("balance", _cartpole_park(0.5), "balance parked at x = +0.5"),
         "swingup_left": RewardMode("swingup", _cartpole_offset(-1.0), "swing up at x = -1"),
+    },
+    "point_mass": {
+        "reach_left": RewardMode("easy", _point_mass_reach(-0.15), "reach (-0.15, 0)"),
+        "reach_right": RewardMode("easy", _point_mass_reach(0.15), "reach (+0.15, 0)"),
     },
 }

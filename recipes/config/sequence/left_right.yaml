@@ -3,4 +3,6 @@
 # (same dynamics and start states; a cart parked on the wrong side earns nothing).
 sequence: left_right
 tasks: [cartpole-park_left, cartpole-park_right]
-frames_per_task: 12000   # the same 24 000-frame stream as the default sequence
+# 20 000 frames per task (a 40 000-frame stream, longer than the other sequences' 24 000): with
+# 12 000, sac learned park_left only to 0.40 and so had nothing to forget (README).
+frames_per_task: 20000
