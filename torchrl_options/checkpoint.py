@@ -31,6 +31,8 @@ __all__ = [
     "to_weights_only",
     "get_rng_states",
     "set_rng_states",
+    "numpy_rng_state_to_dict",
+    "numpy_rng_state_from_dict",
 ]
 
 logger = logging.getLogger(__name__)
@@ -201,10 +203,28 @@ def _verify(path: Path) -> str | None:
     return None
 
 
+def numpy_rng_state_to_dict(state: tuple) -> dict[str, Any]:
+    """A numpy ``MT19937`` state tuple (``np.random.get_state()``, ``RandomState.get_state()``)
+    as tensors and numbers, weights_only-safe."""
+    name, keys, pos, has_gauss, cached_gaussian = state
+    return {
+        "name": str(name),
+        "keys": torch.from_numpy(np.asarray(keys).astype(np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached_gaussian),
+    }
+
+
+def numpy_rng_state_from_dict(state: Mapping[str, Any]) -> tuple:
+    """The ``set_state`` tuple of :func:`numpy_rng_state_to_dict`'s dict."""
+    keys = state["keys"].numpy().astype(np.uint32)
+    return (state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"])
+
+
 def get_rng_states() -> dict[str, Any]:
     """The states of Python's, numpy's and torch's global generators (and CUDA's, once CUDA is
     initialised), weights_only-safe."""
-    np_state = np.random.get_state()
     cuda = {}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         # action sampling, gate noise and replay sampling draw from it on a CUDA device
@@ -212,13 +232,7 @@ def get_rng_states() -> dict[str, Any]:
     return {
         **cuda,
         "python": _tuple_to_lists(random.getstate()),
-        "numpy": {
-            "name": np_state[0],
-            "keys": torch.from_numpy(np_state[1].astype(np.int64)),
-            "pos": int(np_state[2]),
-            "has_gauss": int(np_state[3]),
-            "cached_gaussian": float(np_state[4]),
-        },
+        "numpy": numpy_rng_state_to_dict(np.random.get_state()),
         "torch": torch.get_rng_state(),
     }
 
@@ -227,16 +241,7 @@ def set_rng_states(states: Mapping[str, Any]) -> None:
     """Restore the generators saved by :func:`get_rng_states`."""
     version, internal, gauss = states["python"]
     random.setstate((version, tuple(internal), gauss))
-    np_state = states["numpy"]
-    np.random.set_state(
-        (
-            np_state["name"],
-            np_state["keys"].numpy().astype(np.uint32),
-            np_state["pos"],
-            np_state["has_gauss"],
-            np_state["cached_gaussian"],
-        )
-    )
+    np.random.set_state(numpy_rng_state_from_dict(states["numpy"]))
     torch.set_rng_state(states["torch"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])

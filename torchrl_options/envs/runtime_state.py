@@ -29,8 +29,15 @@ from typing import Any
 import mujoco
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
+
+from torchrl_options.checkpoint import (
+    numpy_rng_state_from_dict,
+    numpy_rng_state_to_dict,
+    to_weights_only,
+)
 
 __all__ = [
     "collector_runtime_state",
@@ -48,24 +55,6 @@ _MODEL_FIELDS = (
     "body_pos", "body_quat", "geom_pos", "geom_quat", "geom_size", "geom_rgba", "site_pos",
     "site_quat", "site_size", "site_rgba", "light_pos", "light_dir", "wrap_prm", "hfield_data",
 )  # fmt: skip
-
-
-def random_state_to_dict(random: np.random.RandomState) -> dict[str, Any]:
-    """A ``RandomState``'s state as tensors and numbers (``weights_only``-safe)."""
-    name, keys, pos, has_gauss, cached_gaussian = random.get_state()
-    return {
-        "name": str(name),
-        "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-        "pos": int(pos),
-        "has_gauss": int(has_gauss),
-        "cached_gaussian": float(cached_gaussian),
-    }
-
-
-def random_state_from_dict(state: dict[str, Any]) -> tuple:
-    """The ``RandomState.set_state`` tuple of :func:`random_state_to_dict`'s dict."""
-    keys = state["keys"].numpy().astype(np.uint32)
-    return (state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"])
 
 
 def _base_and_transform(env: EnvBase) -> tuple[EnvBase, Any]:
@@ -164,7 +153,7 @@ def env_runtime_state(env: EnvBase) -> dict[str, Any]:
             "physics": _physics_state(dm_env.physics),
             "step_count": int(dm_env._step_count),
             "reset_next_step": bool(dm_env._reset_next_step),
-            "random": random_state_to_dict(dm_env.task.random),
+            "random": numpy_rng_state_to_dict(dm_env.task.random.get_state()),
         }
         for dm_env in _dm_control_envs(base)
     ]
@@ -204,7 +193,18 @@ def load_env_runtime_state(env: EnvBase, state: dict[str, Any]) -> None:
         dm_env._step_count = int(env_state["step_count"])
         dm_env._reset_next_step = bool(env_state["reset_next_step"])
         # in place: TaskSwitch recognises its generators by identity (a new one means reseeding)
-        dm_env.task.random.set_state(random_state_from_dict(env_state["random"]))
+        dm_env.task.random.set_state(numpy_rng_state_from_dict(env_state["random"]))
+
+
+def _single_process_carrier(collector: Any, caller: str) -> Any:
+    """The tensordict a single-process ``Collector`` carries; other collectors are refused."""
+    carrier = getattr(collector, "_carrier", None)
+    if carrier is None or not isinstance(getattr(collector, "env", None), EnvBase):
+        raise NotImplementedError(
+            f"{caller} supports a single-process torchrl Collector; got "
+            f"{type(collector).__name__} (its envs live in worker processes)."
+        )
+    return carrier
 
 
 def collector_runtime_state(collector: Any) -> dict[str, Any]:
@@ -222,14 +222,7 @@ def collector_runtime_state(collector: Any) -> dict[str, Any]:
         NotImplementedError: for multi-process and distributed collectors, whose envs and
             carried tensordicts live in other processes.
     """
-    carrier = getattr(collector, "_carrier", None)
-    if carrier is None or not isinstance(getattr(collector, "env", None), EnvBase):
-        raise NotImplementedError(
-            f"collector_runtime_state supports a single-process torchrl Collector; got "
-            f"{type(collector).__name__} (its envs live in worker processes)."
-        )
-    from torchrl_options.checkpoint import to_weights_only
-
+    carrier = _single_process_carrier(collector, "collector_runtime_state")
     state = {
         # TorchRL keeps the carried tensordict in a private attribute and has no public API
         # for it (its Collector.load_state_dict starts a fresh trajectory instead).
@@ -237,25 +230,17 @@ def collector_runtime_state(collector: Any) -> dict[str, Any]:
         "batch_size": torch.Size(carrier.batch_size),
         "env": env_runtime_state(collector.env),
     }
-    if getattr(collector, "track_traj_ids", False):  # the next trajectory ids (public state)
-        state["traj_pool"] = collector.state_dict()["traj_pool"]
+    if getattr(collector, "track_traj_ids", False):
+        # the next trajectory ids; what Collector.state_dict stores, without copying the policy
+        state["traj_pool"] = collector._traj_pool.state_dict()
     return state
 
 
 def load_collector_runtime_state(collector: Any, state: dict[str, Any]) -> None:
     """Restores :func:`collector_runtime_state` into a collector built as the saved one was."""
-    from tensordict import TensorDict
-
-    if not isinstance(getattr(collector, "env", None), EnvBase) or not hasattr(
-        collector, "_carrier"
-    ):
-        raise NotImplementedError(
-            f"load_collector_runtime_state supports a single-process torchrl Collector; got "
-            f"{type(collector).__name__}."
-        )
+    old = _single_process_carrier(collector, "load_collector_runtime_state")
     load_env_runtime_state(collector.env, state["env"])
     carrier = TensorDict(state["carrier"], batch_size=state["batch_size"])
-    old = collector._carrier
     # a fresh carrier holds the reset keys; one saved mid-run also the policy's last outputs
     missing = set(old.keys(True, True)) - set(carrier.keys(True, True))
     if missing:

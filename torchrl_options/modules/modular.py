@@ -126,7 +126,7 @@ class ModularOptionCritic(nn.Module):
         expert_hidden: hidden width inside each expert. Defaults to ``num_cells``.
         noisy_gating: noisy top-k in training mode. Defaults to ``True``.
         moe_kwargs: extra :class:`MixtureOfExperts` arguments. ``dispatch`` defaults to
-            ``"auto"`` here (dense up to 64 experts: a modular update at K=16 is 3.5x faster
+            ``"auto"`` here (dense up to 64 experts: a modular update at K=16 is 3.6x faster
             than with per-sample weight gathers, most of them under the critics' vmap).
 
     Attributes:

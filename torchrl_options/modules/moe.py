@@ -62,7 +62,7 @@ class MixtureOfExperts(nn.Module):
             sample); ``"dense"`` runs every expert and weights them (the same output up to float
             rounding); ``"auto"``: dense for ``num_experts <= 64`` without ``sparse_grad``,
             where it is measured faster (``benchmarks/moe_scaling.py``: 5x at K=8, 1.2x at
-            K=64 on the CPU; 3.5x for a modular option critic's update at K=16), sparse
+            K=64 on the CPU; 3.6x for a modular option critic's update at K=16), sparse
             otherwise. The softmax gate is always dense. Defaults to ``"sparse"``.
         sparse_grad: sparse expert gradients (see :class:`ExpertBank`). Defaults to ``False``.
         activation_class: expert hidden activation. Defaults to ``nn.ReLU``.
