@@ -28,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _stock_modules import PATHS, stock_modules  # noqa: E402  (benchmarks/ is on sys.path)
 from dm_control import suite  # noqa: E402
 from tensordict.nn import NormalParamExtractor, TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
@@ -98,13 +99,16 @@ def sac_actor(
     )
 
 
-def collector_fps(make_env, policy, frames: int, frames_per_batch: int) -> float:
+def collector_fps(
+    make_env, policy, frames: int, frames_per_batch: int, compile_policy: bool = False
+) -> float:
     collector = Collector(
         make_env(),  # a fresh env: shutdown() closes it
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=-1,
         auto_register_policy_transforms=False,
+        compile_policy=compile_policy or None,  # torchrl's own switch: torch.compile(policy)
     )
     it = iter(collector)
     next(it)  # warm-up batch
@@ -118,6 +122,12 @@ def collector_fps(make_env, policy, frames: int, frames_per_batch: int) -> float
     elapsed = clock() - start
     collector.shutdown()
     return done / elapsed
+
+
+def stocked(function, *args, paths=tuple(PATHS)):
+    """``function(*args)`` with the package's direct paths off (benchmarks/_stock_modules.py)."""
+    with stock_modules(paths=paths):
+        return function(*args)
 
 
 def per_call_us(module, td, n: int = 300) -> float:
@@ -167,6 +177,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repetitions, best kept")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="600 frames, 1 repeat")
+    parser.add_argument(
+        "--stock",
+        action="store_true",
+        help="also run the option policy with the direct paths off (stock TorchRL modules)",
+    )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also run the option policy (stock modules) compiled by the Collector",
+    )
     args = parser.parse_args()
     if args.quick:
         args.frames, args.repeats = 600, 1
@@ -226,11 +246,31 @@ def main() -> None:
             option_env, agent.policy, args.frames, args.frames_per_batch
         ),
     }
+    if args.stock:
+        runs["option policy, stock"] = lambda: stocked(
+            collector_fps, option_env, agent.policy, args.frames, args.frames_per_batch
+        )
+        for path in PATHS:  # one direct path off at a time: what each one pays
+            runs[f"option policy, {path} off"] = lambda path=path: stocked(
+                collector_fps,
+                option_env,
+                agent.policy,
+                args.frames,
+                args.frames_per_batch,
+                paths=(path,),
+            )
+    if args.compile:
+        # The first compiled batch (the warm-up one) pays the compilation; timed apart.
+        runs["option policy, compiled"] = lambda: stocked(
+            collector_fps, option_env, agent.policy, args.frames, args.frames_per_batch, True
+        )
     best = dict.fromkeys(runs, 0.0)
     pair_ratios = []  # option / SAC within each repetition: both measured under the same load
+    per_repetition = []
     with torch.no_grad():
         for _ in range(args.repeats):  # interleaved so that machine load hits every run alike
             fps = {name: run() for name, run in runs.items()}
+            per_repetition.append(fps)
             pair_ratios.append(fps["option policy"] / fps["SAC actor, plain env"])
             for name, value in fps.items():
                 best[name] = max(best[name], value)
@@ -240,7 +280,7 @@ def main() -> None:
         f"threads={args.threads}, frames per CPU-second (best of repeats)"
     )
     for name, fps in best.items():
-        print(f"  {name:<24s} {fps:9.0f} frames/s")
+        print(f"  {name:<30s} {fps:9.0f} frames/s")
     option = best["option policy"]
     print(
         f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x   (goal >= 0.8x)"
@@ -251,6 +291,14 @@ def main() -> None:
         f"(median {float(np.median(pair_ratios)):.2f}x)"
     )
     print(f"  option / SAC (our modules) {option / best['SAC actor, our modules']:.2f}x")
+    for name in best:
+        if name.startswith("option policy, "):
+            per_rep = [r[name] / r["option policy"] for r in per_repetition]
+            print(
+                f"  {name} / option policy  {best[name] / option:.2f}x   (per repetition "
+                f"{', '.join(f'{r:.2f}' for r in per_rep)}; CPU us per frame "
+                f"{1e6 / best[name] - 1e6 / option:+.0f})"
+            )
     print(f"  option / raw dm_control   {option / best['raw dm_control']:.2f}x")
     print(
         f"  SAC    / raw dm_control   {best['SAC actor, plain env'] / best['raw dm_control']:.2f}x"
