@@ -6,16 +6,19 @@ Frames/s, one process, measured side by side (absolute numbers drift on shared m
 * a TorchRL ``Collector`` running a SAC actor (``ProbabilisticActor`` + ``TanhNormal``, MLP
   ``depth`` x ``num_cells``) over ``DMControlEnv`` + ``CatTensors`` + ``DoubleToFloat``, and the
   same SAC actor over the option env (+ ``InitTracker`` + option primer), which isolates the
-  policy cost, and the same SAC network built from this package's ``FastWriteModule`` and
-  ``SquashedGaussianActor`` (the tensordict plumbing the option policy uses);
+  policy cost;
 * the same ``Collector`` running the option policy (termination head, option-value critic,
   ``OptionSelector``, MoE intra-option actor with ``num_options`` gates over ``K`` experts,
-  top-``k``) over the option env.
+  top-``k``) over the option env;
+* with ``--compile``, the option policy and the SAC actor compiled by the ``Collector``
+  (``compile_policy=True``: ``torch.compile`` of the policy; the first batch, which compiles,
+  is timed apart).
 
 Usage::
 
     python benchmarks/collect.py            # 4 options, K=16, k=2, 256 cells, 3000 frames x 3
     python benchmarks/collect.py --quick    # short run
+    python benchmarks/collect.py --compile  # also compiled
 """
 
 from __future__ import annotations
@@ -28,7 +31,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _stock_modules import PATHS, stock_modules  # noqa: E402  (benchmarks/ is on sys.path)
 from dm_control import suite  # noqa: E402
 from tensordict.nn import NormalParamExtractor, TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
@@ -43,12 +45,7 @@ from torchrl.envs import (  # noqa: E402
 )
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal  # noqa: E402
 
-from torchrl_options.modules import (  # noqa: E402
-    SquashedGaussianActor,
-    make_option_agent,
-    make_option_env,
-)
-from torchrl_options.modules._tdmodule import FastWriteModule  # noqa: E402
+from torchrl_options.modules import make_option_agent, make_option_env  # noqa: E402
 
 # Process CPU time, not wall time: one thread, no waiting on I/O, so CPU time is the cost of
 # a frame and is much less disturbed than wall time by other jobs on a shared machine.
@@ -76,8 +73,6 @@ def sac_actor(
     action_spec,
     num_cells: int,
     depth: int,
-    module_cls=TensorDictModule,
-    actor_cls=ProbabilisticActor,
 ) -> ProbabilisticActor:
     net = nn.Sequential(
         MLP(
@@ -89,8 +84,8 @@ def sac_actor(
         ),
         NormalParamExtractor(),
     )
-    return actor_cls(
-        module_cls(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=action_spec,
         distribution_class=TanhNormal,
@@ -99,8 +94,16 @@ def sac_actor(
     )
 
 
+FIRST_BATCH_S: dict[str, float] = {}  # label -> wall seconds of the first (compiling) batch
+
+
 def collector_fps(
-    make_env, policy, frames: int, frames_per_batch: int, compile_policy: bool = False
+    make_env,
+    policy,
+    frames: int,
+    frames_per_batch: int,
+    compile_policy: bool = False,
+    label: str | None = None,
 ) -> float:
     collector = Collector(
         make_env(),  # a fresh env: shutdown() closes it
@@ -111,7 +114,10 @@ def collector_fps(
         compile_policy=compile_policy or None,  # torchrl's own switch: torch.compile(policy)
     )
     it = iter(collector)
-    next(it)  # warm-up batch
+    started = time.perf_counter()
+    next(it)  # warm-up batch (compiles a compiled policy)
+    if label is not None and label not in FIRST_BATCH_S:
+        FIRST_BATCH_S[label] = time.perf_counter() - started
     # Closing a batched env (previous runs' shutdown) raises torch's thread count by its
     # number of workers (torchrl BatchedEnvBase.close): restore it before timing.
     torch.set_num_threads(THREADS)
@@ -122,12 +128,6 @@ def collector_fps(
     elapsed = clock() - start
     collector.shutdown()
     return done / elapsed
-
-
-def stocked(function, *args, paths=tuple(PATHS)):
-    """``function(*args)`` with the package's direct paths off (benchmarks/_stock_modules.py)."""
-    with stock_modules(paths=paths):
-        return function(*args)
 
 
 def per_call_us(module, td, n: int = 300) -> float:
@@ -178,14 +178,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="600 frames, 1 repeat")
     parser.add_argument(
-        "--stock",
-        action="store_true",
-        help="also run the option policy with the direct paths off (stock TorchRL modules)",
-    )
-    parser.add_argument(
         "--compile",
         action="store_true",
-        help="also run the option policy (stock modules) compiled by the Collector",
+        help="also run the option policy compiled by the Collector (compile_policy=True)",
     )
     args = parser.parse_args()
     if args.quick:
@@ -216,12 +211,6 @@ def main() -> None:
     obs_dim = specs.observation_spec["observation"].shape[-1]
     action_spec = specs.action_spec[(0,) * (specs.action_spec.ndim - 1)]
     sac = sac_actor(obs_dim, action_spec, args.num_cells, args.depth)
-    # The option policy's modules take direct paths through tensordict's bookkeeping
-    # (FastWriteModule, SquashedGaussianActor); a SAC actor built from the same two classes
-    # shows how much of the ratio comes from that alone.
-    sac_lean = sac_actor(
-        obs_dim, action_spec, args.num_cells, args.depth, FastWriteModule, SquashedGaussianActor
-    )
     agent = make_option_agent(
         specs.observation_spec["observation"],
         action_spec,
@@ -239,31 +228,19 @@ def main() -> None:
         "SAC actor, option env": lambda: collector_fps(
             option_env, sac, args.frames, args.frames_per_batch
         ),
-        "SAC actor, our modules": lambda: collector_fps(
-            plain_env, sac_lean, args.frames, args.frames_per_batch
-        ),
         "option policy": lambda: collector_fps(
             option_env, agent.policy, args.frames, args.frames_per_batch
         ),
     }
-    if args.stock:
-        runs["option policy, stock"] = lambda: stocked(
-            collector_fps, option_env, agent.policy, args.frames, args.frames_per_batch
-        )
-        for path in PATHS:  # one direct path off at a time: what each one pays
-            runs[f"option policy, {path} off"] = lambda path=path: stocked(
-                collector_fps,
-                option_env,
-                agent.policy,
-                args.frames,
-                args.frames_per_batch,
-                paths=(path,),
-            )
     if args.compile:
         # The first compiled batch (the warm-up one) pays the compilation; timed apart.
-        runs["option policy, compiled"] = lambda: stocked(
-            collector_fps, option_env, agent.policy, args.frames, args.frames_per_batch, True
+        runs["SAC actor, compiled"] = lambda: collector_fps(
+            plain_env, sac, args.frames, args.frames_per_batch, True, "SAC actor, compiled"
         )
+        runs["option policy, compiled"] = lambda: collector_fps(
+            option_env, agent.policy, args.frames, args.frames_per_batch, True,
+            "option policy, compiled",
+        )  # fmt: skip
     best = dict.fromkeys(runs, 0.0)
     pair_ratios = []  # option / SAC within each repetition: both measured under the same load
     per_repetition = []
@@ -282,15 +259,20 @@ def main() -> None:
     for name, fps in best.items():
         print(f"  {name:<30s} {fps:9.0f} frames/s")
     option = best["option policy"]
-    print(
-        f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x   (goal >= 0.8x)"
-    )
+    print(f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x")
     print(f"  option / SAC (option env) {option / best['SAC actor, option env']:.2f}x")
     print(
         f"  option / SAC per repetition {', '.join(f'{r:.2f}' for r in pair_ratios)}  "
         f"(median {float(np.median(pair_ratios)):.2f}x)"
     )
-    print(f"  option / SAC (our modules) {option / best['SAC actor, our modules']:.2f}x")
+    if args.compile:
+        print(
+            f"  compiled option / compiled SAC {best['option policy, compiled'] / best['SAC actor, compiled']:.2f}x"
+        )
+        print(
+            "  first (compiling) batch, wall s: "
+            + ", ".join(f"{name} {seconds:.1f}" for name, seconds in FIRST_BATCH_S.items())
+        )
     for name in best:
         if name.startswith("option policy, "):
             per_rep = [r[name] / r["option policy"] for r in per_repetition]

@@ -20,7 +20,6 @@ import time
 import warnings
 
 import torch
-from _stock_modules import stock_modules  # noqa: E402  (benchmarks/ is on sys.path)
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
@@ -137,10 +136,8 @@ class Runner:
     """One update (forward, backward, Adam, SoftUpdate) per step, eager or compiled; with
     ``mer`` the step is a MER meta-update (s=1, k=2, SGD inner steps) plus the SoftUpdate."""
 
-    def __init__(
-        self, loss, batch: TensorDict, compile: bool, mer: bool = False, stock: bool = False
-    ) -> None:
-        self.loss, self.batch, self.stock = loss, batch, stock
+    def __init__(self, loss, batch: TensorDict, compile: bool, mer: bool = False) -> None:
+        self.loss, self.batch = loss, batch
         updater = SoftUpdate(loss, tau=0.005)
         if mer:
             memory = TensorDictReplayBuffer(
@@ -166,17 +163,15 @@ class Runner:
 
     def warmup(self, calls: int) -> None:
         start = time.perf_counter()
-        with stock_modules(self.stock):
-            for _ in range(calls):
-                self.step_fn(self.batch.clone(False))
+        for _ in range(calls):
+            self.step_fn(self.batch.clone(False))
         self.compile_seconds = time.perf_counter() - start
 
     def rate(self, updates: int) -> float:
-        with stock_modules(self.stock):  # direct paths off for this variant only
-            start = time.perf_counter()
-            for _ in range(updates):
-                self.step_fn(self.batch.clone(False))
-            return updates / (time.perf_counter() - start)
+        start = time.perf_counter()
+        for _ in range(updates):
+            self.step_fn(self.batch.clone(False))
+        return updates / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -196,11 +191,6 @@ def main() -> None:
         "--compile", action="store_true", help="also run each variant compiled (UpdateStep / MER)"
     )
     parser.add_argument("--only", default="", help="comma-separated variants, e.g. SAC,SOC+MoE")
-    parser.add_argument(
-        "--stock",
-        action="store_true",
-        help="also run each SOC variant eager with the direct paths off (stock TorchRL modules)",
-    )
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.updates = 3, 20
@@ -228,9 +218,6 @@ def main() -> None:
             torch.manual_seed(0)
             label = f"{name}{' compiled' if compiled else ''}"
             runners[label] = Runner(make().to(device), batch, compiled, mer)
-        if args.stock and name.startswith(("SOC", "modular")):
-            torch.manual_seed(0)
-            runners[f"{name} stock"] = Runner(make().to(device), batch, False, mer, stock=True)
     for runner in runners.values():  # warm-up (allocator, vmap caches; compilation)
         runner.warmup(max(3, args.updates // 10))
     rates = {name: [] for name in runners}
@@ -261,16 +248,11 @@ def main() -> None:
 
     base = "SAC compiled" if "SAC compiled" in rates else "SAC"
     for name in rates:
-        for suffix in (" compiled", " stock"):
-            if name.endswith(suffix) and name[: -len(suffix)] in rates:
-                print(f"ratio {name} / eager = {ratio(name, name[: -len(suffix)])}")
+        if name.endswith(" compiled") and name[: -len(" compiled")] in rates:
+            print(f"ratio {name} / eager = {ratio(name, name[: -len(' compiled')])}")
     if base in rates:
         for name in rates:
-            if (
-                name != base
-                and not name.endswith(" stock")
-                and name.endswith("compiled") == base.endswith("compiled")
-            ):
+            if name != base and name.endswith("compiled") == base.endswith("compiled"):
                 print(f"ratio {name} / {base} = {ratio(name, base)}")
 
 

@@ -107,6 +107,7 @@ from torchrl_options.evaluation import (
 )
 from torchrl_options.modules import moe_expert_usage
 from torchrl_options.modules.option_stats import option_log_dict
+from torchrl_options.objectives.update_step import compile_kwargs
 
 log = logging.getLogger("continual_soc")
 
@@ -150,10 +151,10 @@ def clean_expert_usage(agent, states, num_options: int) -> dict[str, torch.Tenso
     return moe_expert_usage(agent.networks["actor"])
 
 
-def evaluate(agent, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
+def evaluate(policy, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
     """Deterministic mean return per task (greedy option, mean action)."""
     return evaluate_modes(
-        agent.policy,
+        policy,
         eval_env,
         tasks,
         num_episodes=int(cfg.eval.episodes),
@@ -252,6 +253,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 "it in their workers), so new episodes start from new random streams"
             )
         set_rng_states(checkpoint["rng"])  # last: building the collector and envs draws from it
+    # compile.compile: evaluation runs the policy compiled too (its deterministic mode is a
+    # second graph; the collector compiles its own copy of the call)
+    compiled = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+    eval_policy = agent.policy if compiled is None else torch.compile(agent.policy, **compiled)
     progress = tqdm.tqdm(
         total=total_frames,
         initial=state["frames"],
@@ -267,7 +272,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         at_task_end = frames > 0 and frames % frames_per_task == 0
         seen = task_of(frames) + 1 if frames > 0 else 0
         names = tasks if (at_task_end or frames == 0) else tasks[: min(seen + 1, len(tasks))]
-        returns = evaluate(agent, eval_env, cfg, names)
+        returns = evaluate(eval_policy, eval_env, cfg, names)
         for name, value in returns.items():
             state["curves"][name].append([frames, float(value)])
         if frames == 0:

@@ -51,6 +51,7 @@ from torchrl_options.modules.option_actor import squashed_gaussian_actor
 from torchrl_options.modules.option_selector import OptionSelector
 from torchrl_options.modules.option_state import make_option_primer
 from torchrl_options.objectives import SoftOptionCriticLoss
+from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
 
@@ -569,9 +570,12 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
         "policy_device": device,
         "storing_device": device,
     }
+    # compile.compile: the collector compiles its policy too (torchrl's compile_policy); at batch
+    # 1 the compiled graph replaces tensordict's per-module bookkeeping (benchmarks/collect.py).
+    compiled = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
     if workers == 1:
-        return Collector(factories[0](), policy, **common, **devices)
-    return MultiSyncCollector(factories, policy, **common, **devices)
+        return Collector(factories[0](), policy, compile_policy=compiled, **common, **devices)
+    return MultiSyncCollector(factories, policy, compile_policy=compiled, **common, **devices)
 
 
 def load_replay_buffer_state(buffer: TensorDictReplayBuffer, state: dict[str, Any]) -> None:

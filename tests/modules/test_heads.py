@@ -99,11 +99,11 @@ def test_bad_input_raises_naming_the_parameter(build, error, match):
 
 
 @pytest.mark.parametrize("shape", [(5,), (3, 5), (2, 3, 5)])
-def test_mlp_fast_path_equals_module_calls(shape):
-    from torchrl_options.modules.heads import _mlp_forward
-
+def test_head_net_runs_any_batch_shape(shape):
     head = make_option_value_critic(5, 4, num_cells=8)
-    mlp = head.module.backbone
     x = torch.randn(shape)
-    torch.testing.assert_close(_mlp_forward(mlp, x), mlp(x))
-    torch.testing.assert_close(head.module(x), mlp(x))
+    torch.testing.assert_close(head.module(x), head.module.backbone(x))
+    assert head(TensorDict(observation=x, batch_size=shape[:-1]))[head.out_keys[0]].shape == (
+        *shape[:-1],
+        4,
+    )

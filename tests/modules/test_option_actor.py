@@ -3,11 +3,12 @@
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_options.modules import SquashedGaussianActor, make_intra_option_actor
+from torchrl_options.modules import make_intra_option_actor
 
 ACTION = Bounded(-2.0, 2.0, shape=(2,))
 
@@ -108,35 +109,15 @@ def test_bad_input_raises_naming_the_parameter(args, kwargs, error, match):
         make_intra_option_actor(*args, **kwargs)
 
 
-@pytest.mark.parametrize(
-    "mode", [ExplorationType.RANDOM, ExplorationType.DETERMINISTIC, None], ids=str
-)
-def test_direct_forward_matches_stock_probabilistic_actor(mode):
-    actor = make_intra_option_actor(5, ACTION, 4, num_experts=8, num_cells=16).eval()
-    assert isinstance(actor, SquashedGaussianActor)
-    dist_module = actor.module[-1]
-    stock = ProbabilisticActor(
-        actor.module[0],
-        in_keys=["loc", "scale"],
-        out_keys=["action"],
-        spec=actor.spec["action"],
-        distribution_class=TanhNormal,
-        distribution_kwargs=dist_module.distribution_kwargs,
-        return_log_prob=True,
-    )
-    td = _td(16)
-    outputs = []
-    for module in (actor, stock):
-        torch.manual_seed(0)
-        if mode is None:
-            outputs.append(module(td.clone()))
-        else:
-            with set_exploration_type(mode):
-                outputs.append(module(td.clone()))
-    ours, reference = outputs
-    assert set(ours.keys()) == set(reference.keys())
-    for key in reference.keys():
-        torch.testing.assert_close(ours[key], reference[key])
+def test_actor_is_stock_probabilistic_actor_with_tanh_normal():
+    actor = make_intra_option_actor(5, ACTION, 4, num_experts=8, num_cells=16)
+    assert type(actor) is ProbabilisticActor and type(actor.module[0]) is TensorDictModule
+    dist = actor.get_dist(actor.module[0](_td(16)))
+    assert isinstance(dist, TanhNormal)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = actor(_td(16))
+    # the deterministic action is the squashed mean scaled to the bounds [-2, 2]
+    torch.testing.assert_close(td["action"], 2.0 * torch.tanh(td["loc"]))
 
 
 def test_tensordict_out_call_goes_through_probabilistic_actor():

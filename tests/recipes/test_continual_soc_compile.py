@@ -30,17 +30,21 @@ def test_bad_compile_config_is_refused(utils, overrides, match):
         u.validate_config(_compose([*TINY, *overrides]))
 
 
+def _agent(u, cfg):
+    u.validate_config(cfg)
+    env = u.make_env(cfg, seed=0)
+    try:
+        return u.make_agent(cfg, env)
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
 @pytest.mark.parametrize("compiled", [False, True])
 def test_compile_key_reaches_the_updater(utils, algo, compiled):
     u, updaters = utils
     cfg = _compose([f"algo={algo}", f"compile.compile={str(compiled).lower()}", *TINY])
-    u.validate_config(cfg)
-    env = u.make_env(cfg, seed=0)
-    try:
-        agent = u.make_agent(cfg, env)
-    finally:
-        env.close()
+    agent = _agent(u, cfg)
     buffer = u.make_replay_buffer(cfg)
     updater = updaters.make_updater(
         cfg, agent.loss, buffer, updaters.make_target_updater(cfg, agent.loss)
@@ -51,3 +55,19 @@ def test_compile_key_reaches_the_updater(utils, algo, compiled):
     else:
         call = updater.step._step
         assert hasattr(call, "_torchdynamo_orig_callable") == compiled
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_compile_key_compiles_the_collection_policy(utils, compiled):
+    u, _ = utils
+    cfg = _compose(["algo=soc_moe", f"compile.compile={str(compiled).lower()}", *TINY])
+    agent = _agent(u, cfg)
+    collector = u.make_collector(cfg, agent.policy, start_frames=0, total_frames=100)
+    try:
+        # torchrl's own switch: the Collector wraps its policy in torch.compile (dynamo compiles
+        # at the first call, so this test does not pay the compilation)
+        assert collector.compiled_policy == compiled
+        wrapped = collector._wrapped_policy  # torchrl's compile_with_warmup wrapper when compiled
+        assert (wrapped is not collector._wrapped_policy_uncompiled) == compiled
+    finally:
+        collector.shutdown()

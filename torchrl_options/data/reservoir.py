@@ -8,7 +8,6 @@ represented. A FIFO (round-robin) buffer forgets old tasks; a reservoir does not
 from __future__ import annotations
 
 import json
-import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,8 +18,6 @@ from tensordict.utils import NestedKey, expand_as_right, is_tensorclass
 from torch.utils._pytree import tree_leaves, tree_map
 from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import Writer
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["ReservoirWriter"]
 

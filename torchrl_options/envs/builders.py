@@ -9,7 +9,6 @@ by ``CatTensors`` + ``DoubleToFloat``), ``mode`` (int64, hidden, outside ``obser
 from __future__ import annotations
 
 import functools
-import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -32,8 +31,6 @@ from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenM
 from torchrl_options.envs.modes import Mode, available_tasks, parse_modes
 from torchrl_options.envs.schedule import ContinualSchedule
 from torchrl_options.modules._specs import check_positive_int
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["make_hidden_mode_env", "make_dm_control_env", "check_time_limit"]
 

@@ -8,13 +8,10 @@ calls it at every reset and step, so tests of this class test the env's code pat
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["ModeChain", "check_transition_matrix", "check_prior"]
 

@@ -19,7 +19,6 @@ Physics changes live in :mod:`~torchrl_options.envs.physics`, reward functions i
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -28,8 +27,6 @@ from dm_control import suite
 
 from torchrl_options.envs.physics import PhysicsChange
 from torchrl_options.envs.reward_modes import REWARD_MODES
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["Mode", "available_tasks", "parse_mode", "parse_modes"]
 

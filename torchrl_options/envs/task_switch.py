@@ -22,7 +22,6 @@ their workers): the switch forwards the transform's public mode API (:data:`MODE
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -33,8 +32,6 @@ from dm_control.suite.wrappers import pixels
 from torchrl.envs import DMControlWrapper, EnvBase
 
 from torchrl_options.envs.physics import ModelDefaults, PhysicsChange
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["MODE_API", "TaskSwitch", "spec_signature"]
 

@@ -22,7 +22,6 @@ from torchrl_options.modules.modular import (
 from torchrl_options.modules.moe import MixtureOfExperts, moe_balancing_loss, moe_expert_usage
 from torchrl_options.modules.option_actor import (
     IntraOptionPolicyNet,
-    SquashedGaussianActor,
     make_intra_option_actor,
     option_actor_from_net,
     squashed_gaussian_actor,
@@ -52,7 +51,7 @@ __all__ = [
     "SoftmaxGate",
     "moe_balancing_loss",
     "moe_expert_usage",
-    # options (issue 3): option heads, call-and-return policy, option state, modular critic, stats
+    # options: option heads, call-and-return policy, option state, modular option heads, stats
     "IntraOptionPolicyNet",
     "ModularOptionCritic",
     "ModularOptionHeads",
@@ -67,7 +66,6 @@ __all__ = [
     "make_intra_option_actor",
     "squashed_gaussian_actor",
     "option_actor_from_net",
-    "SquashedGaussianActor",
     "make_intra_option_critic",
     "make_modular_option_heads",
     "make_option_agent",

@@ -8,7 +8,6 @@ needs with consistent sizes and keys.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import torch
@@ -27,8 +26,6 @@ from torchrl_options.modules.option_actor import make_intra_option_actor
 from torchrl_options.modules.option_selector import OptionSelector
 
 __all__ = ["OptionPolicy", "make_option_policy", "OptionAgent", "make_option_agent"]
-
-logger = logging.getLogger(__name__)
 
 
 def _out_keys(module: TensorDictModuleBase) -> list:
@@ -76,16 +73,6 @@ class OptionPolicy(TensorDictSequential):
     @property
     def spec(self) -> Composite:
         return self._spec
-
-    def forward(self, tensordict, tensordict_out=None, **kwargs):
-        if tensordict_out is not None or kwargs:
-            return super().forward(tensordict, tensordict_out=tensordict_out, **kwargs)
-        # Every sub-module writes in place into ``tensordict``: calling them in order is the
-        # whole of TensorDictSequential's work here, minus its per-module key bookkeeping
-        # (~5% of a collector step with one env).
-        for module in self.module:
-            tensordict = module(tensordict)
-        return tensordict
 
 
 def _check_num_options(selector: OptionSelector, **modules: TensorDictModuleBase) -> None:

@@ -9,11 +9,9 @@ are pure functions of their inputs (no in-place ops, no data-dependent control f
 
 from __future__ import annotations
 
-import logging
 from typing import Literal
 
 import torch
-import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
@@ -21,7 +19,6 @@ from torchrl.data import TensorSpec
 from torchrl.modules import MLP
 
 from torchrl_options.modules._specs import check_action_spec, feature_dim
-from torchrl_options.modules._tdmodule import FastWriteModule
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
 
 __all__ = [
@@ -31,7 +28,6 @@ __all__ = [
     "make_intra_option_critic",
 ]
 
-logger = logging.getLogger(__name__)
 
 HeadBackbone = Literal["mlp", "per_option", "moe"]
 
@@ -112,7 +108,7 @@ class OptionHeadNet(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1)
         if self.backbone_kind == "mlp":
-            out = _mlp_forward(self.backbone, x)
+            out = self.backbone(x)
         else:
             out = self.backbone(x).squeeze(-1)  # [*B, n, 1] -> [*B, n]
         activation = self.output_activation
@@ -123,33 +119,12 @@ class OptionHeadNet(nn.Module):
         return activation(out)
 
 
-def _mlp_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """``mlp(x)`` for a torchrl ``MLP`` of ``Linear``/``ReLU`` layers, without a module call per layer.
-
-    Why: at batch 1 (a collector stepping one env) the six ``nn.Module`` calls of a 2-layer MLP
-    cost a third of its forward. Parameters are read from the layers at every call, so
-    ``functional_call`` / ``TensorDict.to_module`` (the loss's critic ensembles) still apply;
-    layers of any other type are called as modules.
-    """
-    vector = x.dim() == 1  # one env stepping: F.linear reshapes 1-d inputs at every layer
-    if vector:
-        x = x.unsqueeze(0)
-    for layer in mlp:
-        if isinstance(layer, nn.Linear):
-            x = F.linear(x, layer.weight, layer.bias)
-        elif isinstance(layer, nn.ReLU):
-            x = torch.relu(x)
-        else:
-            x = layer(x)
-    return x.squeeze(0) if vector else x
-
-
 def _head_module(
     net: nn.Module, in_keys: list[NestedKey], out_key: NestedKey, num_options: int
 ) -> TensorDictModule:
     """A head's ``TensorDictModule``, carrying ``num_options`` for the policy builders' checks
     (also used for the modular option critic's heads)."""
-    module = FastWriteModule(net, in_keys=in_keys, out_keys=[out_key])
+    module = TensorDictModule(net, in_keys=in_keys, out_keys=[out_key])
     module.num_options = num_options
     return module
 

@@ -14,7 +14,6 @@ amount of sharing between skills is then learned by the gates. ``sharing`` switc
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -34,7 +33,6 @@ from torchrl_options.modules.option_networks import OptionwiseMLP, check_num_opt
 
 __all__ = ["ModularOptionCritic", "ModularOptionHeads", "make_modular_option_heads", "COMPONENTS"]
 
-logger = logging.getLogger(__name__)
 
 Sharing = Literal["components", "options", "none"]
 COMPONENTS = ("option_value", "policy", "termination")

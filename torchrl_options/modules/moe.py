@@ -8,7 +8,6 @@ experts, so the cost of a forward/backward follows ``k``, not the number of expe
 
 from __future__ import annotations
 
-import logging
 from typing import Literal
 
 import torch
@@ -21,7 +20,6 @@ from torchrl_options.modules.product_key_gate import ProductKeyTopKGate
 
 __all__ = ["MixtureOfExperts", "moe_balancing_loss", "moe_expert_usage"]
 
-logger = logging.getLogger(__name__)
 
 #: ``dispatch="auto"`` runs every expert up to this many (benchmarks/moe_scaling.py crossover).
 DENSE_DISPATCH_MAX_EXPERTS = 64

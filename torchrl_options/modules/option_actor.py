@@ -8,40 +8,25 @@ come from a Mixture of Experts with one gate per option and experts shared acros
 
 from __future__ import annotations
 
-import logging
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import (
-    NormalParamExtractor,
-    TensorDictModule,
-    set_interaction_type,
-)
-from tensordict.nn.probabilistic import interaction_type
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_options.modules._specs import check_action_spec, feature_dim
-from torchrl_options.modules._tanh_normal import DirectTanhNormal
-from torchrl_options.modules._tdmodule import (
-    FastWriteModule,
-    call_parent_forward,
-    is_direct_call,
-)
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
 
 __all__ = [
     "IntraOptionPolicyNet",
-    "SquashedGaussianActor",
     "make_intra_option_actor",
     "option_actor_from_net",
     "squashed_gaussian_actor",
 ]
 
-logger = logging.getLogger(__name__)
 
 Backbone = Literal["moe", "per_option"]
 
@@ -119,65 +104,6 @@ class IntraOptionPolicyNet(nn.Module):
         self, observation: torch.Tensor, option: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.param_extractor(self.backbone(observation, option))
-
-
-class SquashedGaussianActor(ProbabilisticActor):
-    """``ProbabilisticActor`` that runs its modules directly on the common call ``actor(td)``.
-
-    Why: ``ProbabilisticTensorDictSequential.forward`` wraps the same two steps (parameters,
-    then the distribution module) in a ``dispatch`` layer, a nested ``TensorDictSequential``
-    (``det_part``) and a final ``update`` of the input with itself. At batch 1 that bookkeeping
-    is about a tenth of a collector step. With a ``TanhNormal`` in ``RANDOM`` or
-    ``DETERMINISTIC`` exploration mode the action and its log-probability are computed in
-    closed form (the same action bit for bit, the same log-probability to float rounding;
-    ~30 us instead of ~150 us at batch 1, see :class:`~torchrl_options.modules._tanh_normal.DirectTanhNormal`
-    for what falls back) instead of building the distribution. Calls with ``tensordict_out``,
-    keyword arguments, ``skip_existing``, ``return_composite`` or ``inplace`` go through the
-    parent unchanged, as does everything else (``get_dist``, ``log_prob``, specs).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
-        >>> from torchrl.data import Bounded
-        >>> net = torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor())
-        >>> actor = squashed_gaussian_actor(
-        ...     TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        ...     Bounded(-1.0, 1.0, shape=(2,)),
-        ... )
-        >>> td = actor(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))
-        >>> type(actor).__name__, td["action"].shape, td["action_log_prob"].shape
-        ('SquashedGaussianActor', torch.Size([5, 2]), torch.Size([5]))
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._direct_tanh_normal = DirectTanhNormal()
-
-    def forward(self, tensordict: TensorDictBase | None = None, *args, **kwargs):
-        if (
-            not is_direct_call(tensordict, args, kwargs)
-            or self.return_composite
-            or self.inplace is not None
-            or self._select_before_return
-        ):
-            return call_parent_forward(super().forward, tensordict, args, kwargs)
-        *params, dist_module = self.module
-        mode = interaction_type()
-        if mode is None:  # as get_dist_params: the distribution module's default
-            with set_interaction_type(dist_module.default_interaction_type):
-                return self.forward(tensordict)
-        for module in params:
-            tensordict = module(tensordict)
-        if self._requires_sample:
-            sampled = self._direct_tanh_normal(dist_module, tensordict, mode)
-            if sampled is not None:
-                action, log_prob = sampled
-                tensordict.set(dist_module.dist_sample_keys[0], action)
-                if log_prob is not None:
-                    tensordict.set(dist_module.log_prob_key, log_prob)
-                return tensordict
-        return dist_module(tensordict, _requires_sample=self._requires_sample)
 
 
 def make_intra_option_actor(
@@ -260,12 +186,12 @@ def option_actor_from_net(
     observation_key: NestedKey = "observation",
     option_key: NestedKey = "option",
     action_key: NestedKey = "action",
-) -> SquashedGaussianActor:
+) -> ProbabilisticActor:
     """The intra-option actor around ``net: (observation, option) -> (loc, scale)``.
 
     Shared by :func:`make_intra_option_actor` and the modular option critic's policy head.
     """
-    module = FastWriteModule(net, in_keys=[observation_key, option_key], out_keys=["loc", "scale"])
+    module = TensorDictModule(net, in_keys=[observation_key, option_key], out_keys=["loc", "scale"])
     return squashed_gaussian_actor(
         module,
         action_spec,
@@ -282,8 +208,8 @@ def squashed_gaussian_actor(
     action_key: NestedKey = "action",
     num_options: int | None = None,
     observation_dim: int | None = None,
-) -> SquashedGaussianActor:
-    """:class:`SquashedGaussianActor` with a ``TanhNormal`` over ``module``'s ``loc``/``scale`` (eq. 16).
+) -> ProbabilisticActor:
+    """TorchRL's ``ProbabilisticActor`` with a ``TanhNormal`` over ``module``'s ``loc``/``scale`` (eq. 16).
 
     Shared by :func:`make_intra_option_actor`, the modular option critic's policy head and the
     recipe's SAC baseline (which passes no ``num_options``). ``num_options`` and
@@ -295,7 +221,7 @@ def squashed_gaussian_actor(
     high = action_spec.space.high.reshape(-1, action_dim)[0].float()
     while len(action_spec.shape) > 1:
         action_spec = action_spec[0]
-    actor = SquashedGaussianActor(
+    actor = ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
         out_keys=[action_key],

@@ -8,7 +8,6 @@ stay ``torch.vmap``-compatible (TorchRL's critic ensembles vmap them).
 
 from __future__ import annotations
 
-import logging
 import math
 
 import torch
@@ -18,8 +17,6 @@ from torchrl_options.modules._specs import check_positive_int
 from torchrl_options.modules.moe import MixtureOfExperts
 
 __all__ = ["OptionwiseMLP", "OptionMoE", "check_num_options"]
-
-logger = logging.getLogger(__name__)
 
 
 def check_num_options(num_options: int) -> int:

@@ -8,7 +8,6 @@ is drawn, otherwise w_t = w_{t-1}.
 
 from __future__ import annotations
 
-import logging
 import numbers
 
 import torch
@@ -24,8 +23,6 @@ from torchrl_options.modules.option_networks import check_num_options
 from torchrl_options.modules.option_state import make_option_primer
 
 __all__ = ["OptionSelector", "epsilon_greedy_probs"]
-
-logger = logging.getLogger(__name__)
 
 
 def epsilon_greedy_probs(option_value: torch.Tensor, eps: torch.Tensor | float) -> torch.Tensor:

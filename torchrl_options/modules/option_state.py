@@ -19,7 +19,6 @@ was re-selected at t is ``option_terminated | is_init`` (written by :class:`Opti
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 
 import torch
@@ -39,8 +38,6 @@ from torchrl.envs import (
 from torchrl_options.modules.option_networks import check_num_options
 
 __all__ = ["make_option_primer", "make_option_env_transforms", "make_option_env"]
-
-logger = logging.getLogger(__name__)
 
 
 def make_option_primer(num_options: int, *, option_key: NestedKey = "option") -> TensorDictPrimer:

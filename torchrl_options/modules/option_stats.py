@@ -7,8 +7,6 @@ Pure functions of a collector batch (``[*B, T]`` or flat) written by :func:`make
 
 from __future__ import annotations
 
-import logging
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -23,8 +21,6 @@ __all__ = [
     "expert_usage_per_option",
     "option_log_dict",
 ]
-
-logger = logging.getLogger(__name__)
 
 
 def _flag(data: TensorDictBase, key: NestedKey, like: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,6 @@ targets are in DESIGN.md §4. Modelled on :class:`torchrl.objectives.SACLoss`.
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import dataclass
 
@@ -45,8 +44,6 @@ from torchrl_options.objectives._soc_setup import (
 from torchrl_options.objectives._soc_terms import critic_regression, termination_objective
 
 __all__ = ["SoftOptionCriticLoss"]
-
-logger = logging.getLogger(__name__)
 
 
 class SoftOptionCriticLoss(LossModule):
