@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from torchrl.record.loggers import WandbLogger
 
-from torchrl_options.wandb_offline import (
+from tests.wandb_offline import (
     find_offline_runs,
     offline_media_file,
     read_offline_history,

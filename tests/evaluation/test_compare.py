@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
+from tests.wandb_offline import (
+    find_offline_runs,
+    offline_media_file,
+    read_offline_history,
+)
 from torchrl_options.evaluation.compare import (
     compare_runs,
     improvement_probability,
     interval_estimates,
     load_runs,
     main,
-)
-from torchrl_options.wandb_offline import (
-    find_offline_runs,
-    offline_media_file,
-    read_offline_history,
 )
 
 REPS = 200

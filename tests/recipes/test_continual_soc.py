@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_options.checkpoint import load_checkpoint
-from torchrl_options.wandb_offline import (
+from tests.wandb_offline import (
     find_offline_runs,
     offline_media_file,
     read_offline_history,
     read_offline_summary,
 )
+from torchrl_options.checkpoint import load_checkpoint
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 SCRIPT = RECIPES / "continual_soc.py"

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from tests.recipes.test_continual_soc import SCRIPT, TINY_BUDGET, _compose
+from tests.wandb_offline import find_offline_runs, read_offline_history
 from torchrl_options.envs import env_mode_names, make_hidden_mode_env
-from torchrl_options.wandb_offline import find_offline_runs, read_offline_history
 
 TINY = TINY_BUDGET  # the tasks are what these tests vary
 

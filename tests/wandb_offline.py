@@ -4,8 +4,8 @@ wandb >= 0.20 no longer ships a Python reader for its run files (the old
 ``wandb.sdk.internal.datastore``), and ``wandb sync`` needs a server. The file is a LevelDB-log
 stream of protobuf ``Record`` messages (a 7-byte header, then 32 KiB blocks of chunks with a
 4-byte checksum, a 2-byte length and a 1-byte type: full, first, middle or last); this module
-decodes it with wandb's own protobuf classes so that tests and users can check what a run logged
-before uploading it with ``wandb sync <run_dir>/wandb/offline-run-*``: the history rows
+decodes it with wandb's own protobuf classes so that the tests can check what a run logged
+before it is uploaded with ``wandb sync <run_dir>/wandb/offline-run-*``: the history rows
 (:func:`read_offline_history`), the run summary (:func:`read_offline_summary`) and the media
 files the rows point to (:func:`offline_media_file`).
 """
