@@ -160,3 +160,32 @@ def test_mer_with_a_compiled_loss_matches_eager():
         torch.testing.assert_close(b["current_loss"], a["current_loss"], rtol=1e-4, atol=1e-5)
     for a, b in zip(eager_loss.parameters(), compiled_loss.parameters()):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_training_run_learns_as_the_eager_one_does():
+    # The learning smoke test of tests/objectives/test_soc_loss_training.py (constant reward 1,
+    # no termination, gamma 0.5: every option is worth 1 / (1 - gamma) = 2), run through
+    # UpdateStep eagerly and compiled (aot_eager) from the same initial state.
+    torch.manual_seed(0)
+    base = make_loss(hidden=16, alpha_init=1e-3, epsilon=0.1)
+    base.make_value_estimator(gamma=0.5)
+    data = make_batch(batch=64, seed=3)
+    data["next", "reward"] = torch.ones(64, 1)
+    data["next", "terminated"] = torch.zeros(64, 1, dtype=torch.bool)
+    data["next", "done"] = data["next", "terminated"].clone()
+    finals = []
+    for compiled in (False, {"backend": "aot_eager"}):
+        loss = copy.deepcopy(base)
+        optim = torch.optim.Adam(loss.parameters(), lr=3e-3)
+        step = UpdateStep(loss, optim, SoftUpdate(loss, tau=0.1), compile=compiled)
+        torch.manual_seed(1)  # the same actor samples in both runs
+        for _ in range(300):
+            out = step(data)
+        finals.append(out)
+    eager, compiled_out = finals
+    for out in finals:
+        assert abs(out["intra_option_value_mean"].item() - 2.0) < 0.15
+        assert abs(out["option_value_mean"].item() - 2.0) < 0.15
+    for key in ("intra_option_value_mean", "option_value_mean", "loss_intra_qvalue"):
+        torch.testing.assert_close(compiled_out[key], eager[key], rtol=1e-3, atol=1e-3)
