@@ -27,10 +27,10 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from torchrl_options._specs import check_positive_int
 from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
 from torchrl_options.envs.modes import Mode, available_tasks, parse_modes
 from torchrl_options.envs.schedule import ContinualSchedule
-from torchrl_options.modules._specs import check_positive_int
 
 __all__ = ["make_hidden_mode_env", "make_dm_control_env", "check_time_limit"]
 

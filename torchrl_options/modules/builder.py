@@ -16,7 +16,7 @@ from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
-from torchrl_options.modules._specs import check_action_spec, feature_dim
+from torchrl_options._specs import check_action_spec, feature_dim
 from torchrl_options.modules.heads import (
     make_intra_option_critic,
     make_option_value_critic,

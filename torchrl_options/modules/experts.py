@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from torchrl_options.modules._specs import check_positive_int
+from torchrl_options._specs import check_positive_int
 
 __all__ = ["ExpertBank"]
 

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from torchrl_options.modules._specs import check_positive_int
+from torchrl_options._specs import check_positive_int
 
 __all__ = [
     "GateOutput",

@@ -18,7 +18,7 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MLP
 
-from torchrl_options.modules._specs import check_action_spec, feature_dim
+from torchrl_options._specs import check_action_spec, feature_dim
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
 
 __all__ = [
@@ -119,7 +119,7 @@ class OptionHeadNet(nn.Module):
         return activation(out)
 
 
-def _head_module(
+def option_head_module(
     net: nn.Module, in_keys: list[NestedKey], out_key: NestedKey, num_options: int
 ) -> TensorDictModule:
     """A head's ``TensorDictModule``, carrying ``num_options`` for the policy builders' checks
@@ -133,7 +133,7 @@ def _build_head(
     in_features: int, num_options: int, in_keys: list[NestedKey], out_key: NestedKey, **net_kwargs
 ) -> TensorDictModule:
     net = OptionHeadNet(in_features, num_options, **net_kwargs)
-    return _head_module(net, in_keys, out_key, num_options)
+    return option_head_module(net, in_keys, out_key, num_options)
 
 
 def make_termination_head(

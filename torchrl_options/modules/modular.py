@@ -25,8 +25,8 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor
 
-from torchrl_options.modules._specs import check_action_spec, check_positive_int, feature_dim
-from torchrl_options.modules.heads import _head_module
+from torchrl_options._specs import check_action_spec, check_positive_int, feature_dim
+from torchrl_options.modules.heads import option_head_module
 from torchrl_options.modules.moe import MixtureOfExperts
 from torchrl_options.modules.option_actor import option_actor_from_net
 from torchrl_options.modules.option_networks import OptionwiseMLP, check_num_options
@@ -312,11 +312,11 @@ def make_modular_option_heads(
             action_key=action_key,
         )
     if "termination" in network.components:
-        termination = _head_module(
+        termination = option_head_module(
             network.nets["termination"], [observation_key], termination_key, num_options
         )
     if "option_value" in network.components:
-        option_value = _head_module(
+        option_value = option_head_module(
             network.nets["option_value"], [observation_key], option_value_key, num_options
         )
     return ModularOptionHeads(network, actor, termination, option_value)

@@ -13,7 +13,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from torchrl_options.modules._specs import check_positive_int
+from torchrl_options._specs import check_positive_int
 from torchrl_options.modules.experts import ExpertBank
 from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, SoftmaxGate
 from torchrl_options.modules.product_key_gate import ProductKeyTopKGate

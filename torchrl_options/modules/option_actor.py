@@ -17,7 +17,7 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_options.modules._specs import check_action_spec, feature_dim
+from torchrl_options._specs import check_action_spec, feature_dim
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
 
 __all__ = [

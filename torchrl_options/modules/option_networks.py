@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from torchrl_options.modules._specs import check_positive_int
+from torchrl_options._specs import check_positive_int
 from torchrl_options.modules.moe import MixtureOfExperts
 
 __all__ = ["OptionwiseMLP", "OptionMoE", "check_num_options"]

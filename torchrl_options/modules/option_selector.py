@@ -18,7 +18,7 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
-from torchrl_options.modules._specs import check_positive_int
+from torchrl_options._specs import check_positive_int
 from torchrl_options.modules.option_networks import check_num_options
 from torchrl_options.modules.option_state import make_option_primer
 

@@ -24,8 +24,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data.tensor_specs import Composite, TensorSpec
 
+from torchrl_options._specs import check_positive_int
 from torchrl_options.modules import MixtureOfExperts
-from torchrl_options.modules._specs import check_positive_int
 
 __all__ = [
     "check_arguments",

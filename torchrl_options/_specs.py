@@ -1,4 +1,4 @@
-"""Argument and spec checks shared by the modules: turn specs into widths, fail early with clear errors."""
+"""Argument and spec checks shared by modules, envs and objectives: specs to widths, clear errors."""
 
 from __future__ import annotations
 
