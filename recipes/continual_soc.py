@@ -105,8 +105,8 @@ from torchrl_options.evaluation import (
     plot_learning_curves,
     plot_performance_matrix,
 )
+from torchrl_options.evaluation.option_stats import option_log_dict
 from torchrl_options.modules import moe_expert_usage
-from torchrl_options.modules.option_stats import option_log_dict
 from torchrl_options.objectives.update_step import compile_kwargs
 
 log = logging.getLogger("continual_soc")

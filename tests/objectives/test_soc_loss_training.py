@@ -18,8 +18,8 @@ from tests.objectives.soc_nets import (
     make_nets,
 )
 from torchrl_options.modules import MixtureOfExperts, moe_balancing_loss
-from torchrl_options.modules.builder import make_option_agent
 from torchrl_options.modules.option_networks import OptionMoE
+from torchrl_options.modules.option_policy import make_option_agent
 from torchrl_options.objectives import SoftOptionCriticLoss
 from torchrl_options.objectives._functional import rsample_with_log_prob
 

@@ -1,11 +1,5 @@
 """TensorDict modules: Mixture-of-Experts layers and gates, option heads, the option actor."""
 
-from torchrl_options.modules.builder import (
-    OptionAgent,
-    OptionPolicy,
-    make_option_agent,
-    make_option_policy,
-)
 from torchrl_options.modules.experts import ExpertBank
 from torchrl_options.modules.gates import GateOutput, NoisyTopKGate, SoftmaxGate
 from torchrl_options.modules.heads import (
@@ -27,18 +21,17 @@ from torchrl_options.modules.option_actor import (
     squashed_gaussian_actor,
 )
 from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
+from torchrl_options.modules.option_policy import (
+    OptionAgent,
+    OptionPolicy,
+    make_option_agent,
+    make_option_policy,
+)
 from torchrl_options.modules.option_selector import OptionSelector, epsilon_greedy_probs
 from torchrl_options.modules.option_state import (
     make_option_env,
     make_option_env_transforms,
     make_option_primer,
-)
-from torchrl_options.modules.option_stats import (
-    expert_usage_per_option,
-    mean_option_duration,
-    option_log_dict,
-    option_termination_rate,
-    option_usage,
 )
 from torchrl_options.modules.product_key_gate import ProductKeyTopKGate
 
@@ -51,7 +44,7 @@ __all__ = [
     "SoftmaxGate",
     "moe_balancing_loss",
     "moe_expert_usage",
-    # options: option heads, call-and-return policy, option state, modular option heads, stats
+    # options: option heads, call-and-return policy, option state, modular option heads
     "IntraOptionPolicyNet",
     "ModularOptionCritic",
     "ModularOptionHeads",
@@ -62,7 +55,6 @@ __all__ = [
     "OptionSelector",
     "OptionwiseMLP",
     "epsilon_greedy_probs",
-    "expert_usage_per_option",
     "make_intra_option_actor",
     "squashed_gaussian_actor",
     "option_actor_from_net",
@@ -75,8 +67,4 @@ __all__ = [
     "make_option_primer",
     "make_option_value_critic",
     "make_termination_head",
-    "mean_option_duration",
-    "option_log_dict",
-    "option_termination_rate",
-    "option_usage",
 ]

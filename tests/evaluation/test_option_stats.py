@@ -5,14 +5,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_options.modules import (
+from torchrl_options.evaluation import (
     expert_usage_per_option,
-    make_intra_option_actor,
     mean_option_duration,
     option_log_dict,
     option_termination_rate,
     option_usage,
 )
+from torchrl_options.modules import make_intra_option_actor
 
 
 def _batch():
