@@ -180,7 +180,7 @@ def main() -> None:
     parser.add_argument(
         "--compile",
         action="store_true",
-        help="also run the option policy compiled by the Collector (compile_policy=True)",
+        help="also run the option policy and the SAC actor compiled by the Collector",
     )
     args = parser.parse_args()
     if args.quick:
@@ -242,13 +242,11 @@ def main() -> None:
             "option policy, compiled",
         )  # fmt: skip
     best = dict.fromkeys(runs, 0.0)
-    pair_ratios = []  # option / SAC within each repetition: both measured under the same load
-    per_repetition = []
+    per_repetition = []  # runs within one repetition are measured under the same load
     with torch.no_grad():
         for _ in range(args.repeats):  # interleaved so that machine load hits every run alike
             fps = {name: run() for name, run in runs.items()}
             per_repetition.append(fps)
-            pair_ratios.append(fps["option policy"] / fps["SAC actor, plain env"])
             for name, value in fps.items():
                 best[name] = max(best[name], value)
     print(
@@ -259,6 +257,7 @@ def main() -> None:
     for name, fps in best.items():
         print(f"  {name:<30s} {fps:9.0f} frames/s")
     option = best["option policy"]
+    pair_ratios = [r["option policy"] / r["SAC actor, plain env"] for r in per_repetition]
     print(f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x")
     print(f"  option / SAC (option env) {option / best['SAC actor, option env']:.2f}x")
     print(

@@ -75,6 +75,7 @@ from continual_soc_utils import (
     make_replay_buffer,
     memory_capacity,
     method_label,
+    policy_compile_kwargs,
     replay_kind,
     sequence_name,
     stream_frames,
@@ -107,7 +108,6 @@ from torchrl_options.evaluation import (
 )
 from torchrl_options.evaluation.option_stats import option_log_dict
 from torchrl_options.modules import moe_expert_usage
-from torchrl_options.objectives.update_step import compile_kwargs
 
 log = logging.getLogger("continual_soc")
 
@@ -255,7 +255,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         set_rng_states(checkpoint["rng"])  # last: building the collector and envs draws from it
     # compile.compile: evaluation runs the policy compiled too (its deterministic mode is a
     # second graph; the collector compiles its own copy of the call)
-    compiled = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+    compiled = policy_compile_kwargs(cfg)
     eval_policy = agent.policy if compiled is None else torch.compile(agent.policy, **compiled)
     progress = tqdm.tqdm(
         total=total_frames,

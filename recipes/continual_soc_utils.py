@@ -497,6 +497,11 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     )
 
 
+def policy_compile_kwargs(cfg: DictConfig) -> dict | None:
+    """``torch.compile`` kwargs for the collection and evaluation policy (``None``: eager)."""
+    return compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+
+
 def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, total_frames: int):
     """A TorchRL collector over the remaining frames of the continual schedule.
 
@@ -572,7 +577,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     }
     # compile.compile: the collector compiles its policy too (torchrl's compile_policy); at batch
     # 1 the compiled graph replaces tensordict's per-module bookkeeping (benchmarks/collect.py).
-    compiled = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+    compiled = policy_compile_kwargs(cfg)
     if workers == 1:
         return Collector(factories[0](), policy, compile_policy=compiled, **common, **devices)
     return MultiSyncCollector(factories, policy, compile_policy=compiled, **common, **devices)

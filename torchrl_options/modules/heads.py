@@ -111,12 +111,7 @@ class OptionHeadNet(nn.Module):
             out = self.backbone(x)
         else:
             out = self.backbone(x).squeeze(-1)  # [*B, n, 1] -> [*B, n]
-        activation = self.output_activation
-        if isinstance(activation, nn.Identity):
-            return out
-        if isinstance(activation, nn.Sigmoid):
-            return torch.sigmoid(out)
-        return activation(out)
+        return self.output_activation(out)
 
 
 def option_head_module(
