@@ -84,8 +84,13 @@ def test_selector_acts_on_the_first_inter_critic_after_many_updates(separate_los
     collector_q = heads.option_value_critic(td.clone())["option_value"]
     with torch.no_grad():
         loss_q = loss._vmap_inter(td.clone(), loss.inter_qvalue_network_params)["option_value"]
-    torch.testing.assert_close(collector_q, loss_q[0], rtol=0, atol=0)
-    assert (collector_q.argmax(-1) == loss_q[0].argmax(-1)).all()
+    # the same numbers up to float rounding: the loss's vmapped kernels may round differently
+    # from the collector's plain ones on some CPUs (seen: 6e-8 apart on one machine, 0 on another)
+    torch.testing.assert_close(collector_q, loss_q[0])
+    top2 = loss_q[0].topk(2, dim=-1).values
+    clear = (top2[:, 0] - top2[:, 1]) > 1e-5  # rounding cannot flip these argmaxes
+    assert clear.float().mean() > 0.9
+    assert (collector_q.argmax(-1) == loss_q[0].argmax(-1))[clear].all()
     # ... and it was trained: the second critic differs from it only in its own readout
     assert not torch.allclose(loss_q[0], loss_q[1])
 
