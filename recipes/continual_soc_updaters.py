@@ -7,6 +7,7 @@ its update, inside the compiled step for the plain updater.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -65,6 +66,9 @@ class MERUpdater:
     ) -> None:
         mer_cfg = cfg.mer
         self.target_updater = target_updater
+        meta_optimizer = None
+        if mer_cfg.meta_optimizer == "adam":
+            meta_optimizer = functools.partial(torch.optim.Adam, lr=float(cfg.optim.lr))
         self.mer = MetaExperienceReplay(
             loss,
             buffer,
@@ -79,11 +83,9 @@ class MERUpdater:
             generator=torch.Generator().manual_seed(int(cfg.seed)),
             compile=bool(cfg.compile.compile),
             compile_mode=cfg.compile.compile_mode,
+            meta_optimizer=meta_optimizer,  # built over MER's own parameters, checked there
         )
-        self.optimizer = None
-        if mer_cfg.meta_optimizer == "adam":
-            self.optimizer = torch.optim.Adam(self.mer.params, lr=float(cfg.optim.lr))
-            self.mer.meta_optimizer = self.optimizer
+        self.optimizer = self.mer.meta_optimizer
 
     def update(self, batch) -> dict[str, torch.Tensor]:
         out = self.mer.update(batch)

@@ -212,6 +212,9 @@ def test_meta_optimizer_sgd_at_inner_lr_reproduces_pure_mer_and_adam_differs():
     with_adam = run(lambda loss: torch.optim.Adam(loss.parameters(), lr=0.05))
     torch.testing.assert_close(with_sgd, pure, rtol=1e-10, atol=1e-12)
     assert not torch.allclose(with_adam, pure, atol=1e-4)
+    # a factory over MER's own parameters builds the same optimizer
+    adam_factory = run(lambda loss: lambda params: torch.optim.Adam(params, lr=0.05))
+    assert torch.equal(adam_factory, with_adam)
 
 
 def test_inner_gradient_clipping_bounds_the_step_and_update_runs_under_no_grad():
@@ -469,6 +472,226 @@ def test_meta_optimizer_missing_parameters_and_unflat_batch_raise():
     mer = MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1)
     with pytest.raises(ValueError, match="flat"):
         mer.update(_regression_batch(8, 0).reshape(2, 4))
+
+
+def test_meta_optimizer_factory_is_built_over_mer_params_and_checked():
+    loss = LinearRegressionLoss()
+    seen = []
+
+    def factory(params):
+        seen.append(params)
+        return torch.optim.Adam(params, lr=1e-3)
+
+    mer = MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1, meta_optimizer=factory)
+    assert len(seen) == 1 and [id(p) for p in seen[0]] == [id(p) for p in mer.params]
+    assert isinstance(mer.meta_optimizer, torch.optim.Adam)
+    held = mer.meta_optimizer.param_groups[0]["params"]
+    assert [id(p) for p in held] == [id(p) for p in mer.params]
+    # a class is a factory too (its default hyper-parameters)
+    mer = MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1, meta_optimizer=torch.optim.SGD)
+    assert isinstance(mer.meta_optimizer, torch.optim.SGD)
+
+
+@pytest.mark.parametrize(
+    "meta_optimizer, error, match",
+    [
+        ("adam", TypeError, "meta_optimizer must be None, a torch.optim.Optimizer"),
+        (0.1, TypeError, "meta_optimizer must be None"),
+        (lambda params: params, TypeError, "meta_optimizer: the factory must return"),
+        (
+            lambda params: torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=0.1),
+            ValueError,
+            "1 are missing and 1 other",
+        ),
+        (
+            lambda params: torch.optim.SGD([*params, nn.Parameter(torch.zeros(1))], lr=0.1),
+            ValueError,
+            "0 are missing and 1 other trainable",
+        ),
+    ],
+)
+def test_bad_meta_optimizer_raises_at_construction_and_when_set(meta_optimizer, error, match):
+    loss = LinearRegressionLoss()
+    with pytest.raises(error, match=match):
+        MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1, meta_optimizer=meta_optimizer)
+    mer = MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1)
+    with pytest.raises(error, match=match):
+        mer.meta_optimizer = meta_optimizer  # setting it later runs the same check
+    assert mer.meta_optimizer is None
+
+
+def test_meta_optimizer_may_hold_frozen_tensors_besides_mer_params():
+    loss = LinearRegressionLoss()
+    frozen = nn.Parameter(torch.zeros(1), requires_grad=False)
+    optimizer = torch.optim.SGD([*loss.parameters(), frozen], lr=0.1)
+    mer = MetaExperienceReplay(loss, _reservoir(), inner_lr=0.1, meta_optimizer=optimizer)
+    assert mer.meta_optimizer is optimizer
+
+
+# ---------------------------------------------------------------------------- update_from
+class _CountingUpdater:
+    """A target updater that records, at each step, the buffer length and the loss calls so far."""
+
+    def __init__(self, rb: TensorDictReplayBuffer, loss: LinearRegressionLoss) -> None:
+        self.rb, self.loss, self.calls = rb, loss, []
+
+    def step(self) -> None:
+        self.calls.append((len(self.rb), len(self.loss.seen_batch_ids)))
+
+
+def _collected(n: int, first_id: int, seed: int) -> TensorDict:
+    """A batch whose every row has its own ``batch_id`` (first_id, first_id + 1, ...)."""
+    batch = _regression_batch(n, batch_id=0, seed=seed)
+    batch["batch_id"] = torch.arange(first_id, first_id + n)
+    return batch
+
+
+def test_update_from_draws_current_rows_from_collected_and_extends_once_after():
+    loss = LinearRegressionLoss()
+    rb = _reservoir()
+    rb.extend(_regression_batch(32, batch_id=-1, seed=1))  # older memories: id -1
+    memory_before = rb[:].clone()
+    mer = MetaExperienceReplay(
+        loss, rb, inner_lr=0.01, inner_batch_steps=2, current_batch_position="first"
+    )  # extend_buffer=True: update_from still leaves the buffer alone during its updates
+    extends = []
+    extend = rb.extend
+    rb.extend = lambda data: extends.append(data.clone()) or extend(data)
+    updater = _CountingUpdater(rb, loss)
+    collected = _collected(20, first_id=100, seed=2)
+
+    outs = []
+    for out in mer.update_from(collected, num_updates=4, batch_size=8, target_updater=updater):
+        assert len(rb) == 32 and not extends  # nothing written while updating
+        outs.append(out)
+
+    assert len(outs) == 4 and all(int(out["num_inner_steps"]) == 2 for out in outs)
+    assert updater.calls == [(32, 2), (32, 4), (32, 6), (32, 8)]  # stepped after each update
+    currents, memories = loss.seen_batch_ids[0::2], loss.seen_batch_ids[1::2]
+    assert all(set(ids) <= set(range(100, 120)) for ids in currents)  # rows of collected
+    assert all(ids == [-1] for ids in memories)  # memories from before this collection
+    assert len(extends) == 1 and torch.equal(extends[0]["batch_id"], collected["batch_id"])
+    assert len(rb) == 52 and torch.equal(rb[:32]["x"], memory_before["x"])
+
+
+def test_update_from_equals_the_manual_sequence_for_a_fixed_seed():
+    def setup():
+        torch.manual_seed(0)
+        loss = LinearRegressionLoss()
+        rb = _reservoir(seed=3)
+        rb.extend(_regression_batch(64, batch_id=-1, seed=1))
+        mer = MetaExperienceReplay(
+            loss,
+            rb,
+            inner_lr=0.05,
+            within_batch_meta_lr=0.5,
+            num_inner_batches=2,
+            inner_batch_steps=3,
+            memory_batch_size=8,
+            extend_buffer=False,
+            generator=torch.Generator().manual_seed(5),
+            meta_optimizer=lambda params: torch.optim.Adam(params, lr=0.01),
+        )
+        return loss, rb, mer, _CountingUpdater(rb, loss)
+
+    collections = [_collected(24, first_id=100 * (i + 1), seed=10 + i) for i in range(3)]
+
+    loss, rb, mer, updater = setup()
+    torch.manual_seed(42)
+    manual = []
+    for collected in collections:  # what recipes/continual_soc.py does by hand
+        for _ in range(3):
+            index = torch.randint(collected.shape[0], (16,), device=collected.device)
+            manual.append(mer.update(collected[index]))
+            updater.step()
+        rb.extend(collected)
+    manual_weight, manual_rb, manual_ids = loss.weight.detach().clone(), rb[:], loss.seen_batch_ids
+
+    loss, rb, mer, updater = setup()
+    torch.manual_seed(42)
+    owned = []
+    for collected in collections:
+        owned.extend(mer.update_from(collected, 3, 16, target_updater=updater))
+
+    assert torch.equal(loss.weight.detach(), manual_weight)
+    assert loss.seen_batch_ids == manual_ids
+    assert (rb[:] == manual_rb).all()
+    assert len(owned) == len(manual) == 9 and len(updater.calls) == 9
+    for got, want in zip(owned, manual):
+        assert got.keys() == want.keys()
+        for key in want.keys():  # alignment_dot is NaN in reptile mode
+            torch.testing.assert_close(got[key], want[key], rtol=0, atol=0, equal_nan=True)
+
+
+def test_update_from_with_no_updates_only_extends_and_stopping_early_does_not():
+    loss = LinearRegressionLoss()
+    rb = _reservoir()
+    mer = MetaExperienceReplay(loss, rb, inner_lr=0.01)
+    assert list(mer.update_from(_collected(10, 0, seed=0), 0, 4)) == []
+    assert len(rb) == 10 and loss.seen_batch_ids == []
+    for _ in mer.update_from(_collected(10, 10, seed=1), 3, 4):
+        break
+    assert len(rb) == 10  # an interrupted update_from writes nothing
+    empty = _collected(10, 0, seed=0)[:0]
+    assert list(mer.update_from(empty, 0, 4)) == [] and len(rb) == 10
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        ({"num_updates": -1}, ValueError, "num_updates must be an int >= 0"),
+        ({"num_updates": 1.5}, ValueError, "num_updates must be an int >= 0"),
+        ({"batch_size": 0}, ValueError, "batch_size must be an int >= 1"),
+        ({"collected": "unflat"}, ValueError, "flat collected data"),
+        ({"collected": "empty"}, ValueError, "no collected data"),
+        ({"target_updater": object()}, TypeError, "target_updater must be None or have a step"),
+    ],
+)
+def test_update_from_bad_arguments_raise_before_any_update(kwargs, error, match):
+    loss = LinearRegressionLoss()
+    rb = _reservoir()
+    mer = MetaExperienceReplay(loss, rb, inner_lr=0.01)
+    collected = _collected(8, 0, seed=0)
+    if kwargs.get("collected") == "unflat":
+        kwargs["collected"] = collected.reshape(2, 4)
+    elif kwargs.get("collected") == "empty":
+        kwargs["collected"] = collected[:0]
+    arguments = {"collected": collected, "num_updates": 2, "batch_size": 4, **kwargs}
+    with pytest.raises(error, match=match):
+        mer.update_from(**arguments)  # raised on the call, not on the first next()
+    assert len(rb) == 0 and loss.seen_batch_ids == []
+
+
+def test_update_from_moves_soft_option_critic_targets_like_the_manual_loop():
+    from tests.objectives.soc_nets import make_batch, make_loss
+
+    def run(owned: bool):
+        torch.manual_seed(0)
+        loss = make_loss(hidden=8, fixed_alpha=False)
+        loss.make_value_estimator(gamma=0.9)
+        target_updater = SoftUpdate(loss, tau=0.5)
+        rb = _reservoir(capacity=64)
+        rb.extend(make_batch(batch=32, seed=2))
+        mer = MetaExperienceReplay(
+            loss, rb, inner_lr=0.05, memory_batch_size=8, extend_buffer=False
+        )
+        collected = make_batch(batch=24, seed=3)
+        torch.manual_seed(1)
+        if owned:
+            list(mer.update_from(collected, 2, 8, target_updater=target_updater))
+        else:
+            for _ in range(2):
+                index = torch.randint(collected.shape[0], (8,), device=collected.device)
+                mer.update(collected[index])
+                target_updater.step()
+            rb.extend(collected)
+        return _named_tensors(loss, False), _named_tensors(loss, True), len(rb)
+
+    params, targets, size = run(owned=True)
+    want_params, want_targets, want_size = run(owned=False)
+    assert size == want_size == 56
+    assert all(torch.equal(params[n], t) for n, t in want_params.items())
+    assert all(torch.equal(targets[n], t) for n, t in want_targets.items())
 
 
 # ---------------------------------------------------------------------------- SoftOptionCriticLoss

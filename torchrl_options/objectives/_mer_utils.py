@@ -1,5 +1,6 @@
-"""Helpers of ``MetaExperienceReplay``: constructor checks, flat gradient algebra, and the
-per-update diagnostics accumulator behind the TensorDict that :meth:`update` returns.
+"""Helpers of ``MetaExperienceReplay``: constructor checks (the meta-optimizer's included), flat
+gradient algebra, and the per-update diagnostics accumulator behind the TensorDict that
+:meth:`update` returns.
 
 Private: these are implementation details of :mod:`torchrl_options.objectives.mer`, kept apart
 so that the updater's module reads as the algorithm; nothing here is public API.
@@ -8,11 +9,20 @@ so that the updater's module reads as the algorithm; nothing here is public API.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["check_arguments", "flat_dot", "global_norm", "cosine", "UpdateLog"]
+__all__ = [
+    "check_arguments",
+    "build_meta_optimizer",
+    "MetaOptimizerFactory",
+    "flat_dot",
+    "global_norm",
+    "cosine",
+    "UpdateLog",
+]
 
 _POSITIONS = ("first", "last", "random")
 _OBJECTIVES = ("reptile", "gradient_alignment")
@@ -89,6 +99,59 @@ def check_arguments(
         "> 0 or None",
         max_grad_norm,
     )
+
+
+_META_OPTIMIZER_ACCEPTED = (
+    "None, a torch.optim.Optimizer over MER's parameters, or a callable mapping MER's "
+    "parameters to one (e.g. `lambda params: torch.optim.Adam(params, lr=3e-4)`)"
+)
+
+
+MetaOptimizerFactory = Callable[[list[torch.Tensor]], torch.optim.Optimizer]
+
+
+def build_meta_optimizer(
+    meta_optimizer: torch.optim.Optimizer | MetaOptimizerFactory | None,
+    params: Sequence[torch.Tensor],
+) -> torch.optim.Optimizer | None:
+    """The outer optimiser of ``MetaExperienceReplay``, checked against its ``params``.
+
+    ``meta_optimizer`` is ``None``, an optimizer instance, or a factory called once with the
+    list ``params``. The optimizer must hold every tensor of ``params`` and no other tensor
+    that requires grad (MER gives gradients to ``params`` only).
+
+    Raises:
+        TypeError: ``meta_optimizer`` (or what the factory returns) is not an optimizer.
+        ValueError: the optimizer misses some of ``params`` or holds other trainable tensors.
+    """
+    if meta_optimizer is None:
+        return None
+    if isinstance(meta_optimizer, torch.optim.Optimizer):
+        optimizer = meta_optimizer
+    elif callable(meta_optimizer):
+        optimizer = meta_optimizer(list(params))
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise TypeError(
+                "meta_optimizer: the factory must return a torch.optim.Optimizer, got "
+                f"{type(optimizer).__name__}."
+            )
+    else:
+        raise TypeError(
+            f"meta_optimizer must be {_META_OPTIMIZER_ACCEPTED}, got {type(meta_optimizer).__name__}."
+        )
+    held = [p for group in optimizer.param_groups for p in group["params"]]
+    held_ids = {id(p) for p in held}
+    own_ids = {id(p) for p in params}
+    missing = sum(id(p) not in held_ids for p in params)
+    others = sum(id(p) not in own_ids and p.requires_grad for p in held)
+    if missing or others:
+        raise ValueError(
+            f"meta_optimizer must optimise exactly the {len(params)} MER parameters "
+            f"(mer.params): {missing} are missing and {others} other trainable tensors are "
+            "held. Build it from mer.params, or pass a factory "
+            "`meta_optimizer=lambda params: torch.optim.Adam(params, lr=...)`."
+        )
+    return optimizer
 
 
 class UpdateLog:

@@ -7,20 +7,32 @@ the first-order gradient-alignment objective of eq. 18 as an alternative meta ob
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Iterable, Iterator
+from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
-from torchrl_options.objectives._mer_utils import UpdateLog, check_arguments, flat_dot, global_norm
+from torchrl_options._specs import check_positive_int
+from torchrl_options.objectives._mer_utils import (
+    MetaOptimizerFactory,
+    UpdateLog,
+    build_meta_optimizer,
+    check_arguments,
+    flat_dot,
+    global_norm,
+)
 from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["MetaExperienceReplay"]
+
+
+class _Steppable(Protocol):
+    def step(self) -> None: ...
 
 
 class MetaExperienceReplay:
@@ -38,6 +50,11 @@ class MetaExperienceReplay:
     3. If ``extend_buffer``, the current batch is offered to the buffer (after the update, as
        in Algorithm 1, so it is never drawn as its own memory).
 
+    :meth:`update_from` owns the ordering of a training loop that collects a batch and then
+    runs several updates on it: each update's current batch drawn from the newest data, the
+    reservoir left alone during the updates and extended once with the collected data after
+    the last one.
+
     To first order these updates minimise eq. 18, E[L_i + L_j − α ∂L_i/∂θ · ∂L_j/∂θ]: they
     reward gradient alignment (transfer, eq. 6) and punish conflict (interference, eq. 7).
     With ``meta_objective="gradient_alignment"`` eq. 18 is optimised directly instead: each
@@ -50,7 +67,9 @@ class MetaExperienceReplay:
     ``meta_optimizer``: the MER displacement is then turned into a pseudo-gradient
     ``(θ₀ − θ_MER) / inner_lr`` (so ``SGD(lr=inner_lr)`` reproduces pure MER), θ is reset to
     θ₀ and ``meta_optimizer.step()`` is called — Reptile with an Adam outer loop, as in
-    Nichol et al. (2018).
+    Nichol et al. (2018). Pass a factory, ``meta_optimizer=lambda params:
+    torch.optim.Adam(params, lr=3e-4)``, to build it over MER's own parameters
+    (:attr:`params`); it is checked at construction.
 
     The loss must return a TensorDict; its ``loss_*`` entries are summed. Parameters are
     ``loss_module.parameters()`` that require grad: these cover the ``TensorDictParams`` of
@@ -85,8 +104,11 @@ class MetaExperienceReplay:
             ``"random"``.
         meta_objective (str): ``"reptile"`` (MER) or ``"gradient_alignment"`` (eq. 18).
         alignment_coef (float): α of eq. 18 (``gradient_alignment`` only). Defaults to 0.
-        meta_optimizer (torch.optim.Optimizer, optional): outer optimiser over the same
-            parameters; ``None`` (default) is pure MER.
+        meta_optimizer (torch.optim.Optimizer or callable, optional): outer optimiser over
+            exactly MER's parameters (:attr:`params`: all of them, no other trainable tensor),
+            or a factory ``params -> Optimizer`` called once with that list. ``None``
+            (default) is pure MER. Also settable after construction
+            (``mer.meta_optimizer = ...``), with the same check.
         max_grad_norm (float, optional): clip each inner gradient to this global norm.
         exact_grad_cosine (bool): in ``reptile`` mode, spend one extra backward per inner
             batch so ``grad_cosine`` compares current and memory gradients at the same θ;
@@ -99,6 +121,11 @@ class MetaExperienceReplay:
         compile (bool or dict): compile the loss forward and backward of every inner step with
             ``torch.compile`` (``True``: its defaults; a dict: its kwargs). Defaults to ``False``.
         compile_mode (str, optional): ``torch.compile``'s ``mode``.
+
+    Raises:
+        ValueError: naming a bad argument and its accepted values, or a ``meta_optimizer``
+            that does not optimise exactly :attr:`params`.
+        TypeError: ``meta_optimizer`` is neither an optimizer nor a factory of one.
 
     :meth:`update` returns a TensorDict with: every scalar entry of the loss averaged over
     all inner steps (``loss_*``, ``alpha``...), ``current_loss`` / ``memory_loss`` (summed loss
@@ -152,7 +179,7 @@ class MetaExperienceReplay:
         current_batch_position: str = "random",
         meta_objective: str = "reptile",
         alignment_coef: float = 0.0,
-        meta_optimizer: torch.optim.Optimizer | None = None,
+        meta_optimizer: torch.optim.Optimizer | MetaOptimizerFactory | None = None,
         max_grad_norm: float | None = None,
         exact_grad_cosine: bool = False,
         extend_buffer: bool = True,
@@ -192,20 +219,21 @@ class MetaExperienceReplay:
         self.current_batch_position = current_batch_position
         self.meta_objective = meta_objective
         self.alignment_coef = float(alignment_coef)
-        self.meta_optimizer = meta_optimizer
         self.max_grad_norm = max_grad_norm
         self.exact_grad_cosine = exact_grad_cosine
         self.extend_buffer = extend_buffer
         self.generator = generator
         self.params = self._collect_parameters(loss_module, parameters)
-        if meta_optimizer is not None:
-            in_optimizer = {id(p) for group in meta_optimizer.param_groups for p in group["params"]}
-            missing = [p for p in self.params if id(p) not in in_optimizer]
-            if missing:
-                raise ValueError(
-                    f"meta_optimizer must hold all {len(self.params)} MER parameters; "
-                    f"{len(missing)} are missing."
-                )
+        self.meta_optimizer = meta_optimizer  # checked against self.params (the setter)
+
+    @property
+    def meta_optimizer(self) -> torch.optim.Optimizer | None:
+        """The outer optimiser (``None``: pure MER); setting it checks it as the constructor does."""
+        return self._meta_optimizer
+
+    @meta_optimizer.setter
+    def meta_optimizer(self, value) -> None:
+        self._meta_optimizer = build_meta_optimizer(value, self.params)
 
     @staticmethod
     def _collect_parameters(
@@ -312,7 +340,6 @@ class MetaExperienceReplay:
         return int(torch.randint(num_memory + 1, (), generator=self.generator))
 
     # ------------------------------------------------------------------ update
-    @torch.enable_grad()
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """Runs the MER meta-update for one incoming batch (see the class docstring).
 
@@ -322,6 +349,117 @@ class MetaExperienceReplay:
         Returns:
             a TensorDict of detached scalar losses and diagnostics.
         """
+        out = self._meta_update(batch)
+        if self.extend_buffer:
+            self.replay_buffer.extend(batch)
+        return out
+
+    def update_from(
+        self,
+        collected: TensorDictBase,
+        num_updates: int,
+        batch_size: int,
+        target_updater: _Steppable | None = None,
+    ) -> Iterator[TensorDictBase]:
+        """``num_updates`` meta-updates on newly collected data, then the reservoir update.
+
+        The ordering of Riemer et al. (2019), *Learning to Learn without Forgetting by
+        Maximizing Transfer and Minimizing Interference*, Algorithm 1, for a loop that
+        collects a batch of transitions and then updates on it several times: for each update
+
+        1. the current batch is ``batch_size`` rows of ``collected`` drawn with replacement,
+           ``collected[torch.randint(len(collected), (batch_size,), device=collected.device)]``
+           (the global RNG, so a seeded run draws the same rows as that one line would);
+        2. :meth:`update` runs on it *without* extending the buffer (whatever
+           ``extend_buffer`` says): memories come from the reservoir as it was before this
+           collection, so no transition is replayed as a memory of itself;
+        3. ``target_updater.step()`` moves the target networks (e.g. ``SoftUpdate``), whether
+           or not the update was applied.
+
+        After the last update the reservoir is extended once with all of ``collected``.
+        ``num_updates=0`` only extends it (e.g. before learning starts).
+
+        Args:
+            collected (TensorDictBase): the newest transitions, flat (``ndim == 1``).
+            num_updates (int): updates to run, >= 0.
+            batch_size (int): rows of each current batch, >= 1.
+            target_updater (optional): anything with a ``step()`` method, called after each
+                update. Defaults to ``None``.
+
+        Returns:
+            an iterator yielding the TensorDict of :meth:`update` after each update; the
+            reservoir is extended when it is exhausted. Consume it whole (a ``for`` loop, or
+            ``list(...)``); stopping early (``break``, an exception) leaves the reservoir
+            as it was.
+
+        Raises:
+            ValueError: ``collected`` is not flat or is empty while ``num_updates > 0``, or
+                ``num_updates`` / ``batch_size`` is not a valid int.
+            TypeError: ``target_updater`` has no ``step()`` method.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+            >>> from torchrl_options.data import ReservoirWriter
+            >>> from torchrl_options.objectives import MetaExperienceReplay
+            >>> class MSELoss(torch.nn.Module):
+            ...     def __init__(self):
+            ...         super().__init__()
+            ...         self.net = TensorDictModule(torch.nn.Linear(3, 1), ["x"], ["pred"])
+            ...     def forward(self, td):
+            ...         td = self.net(td.copy())
+            ...         return TensorDict({"loss_mse": (td["pred"] - td["y"]).pow(2).mean()})
+            >>> rb = TensorDictReplayBuffer(
+            ...     storage=LazyTensorStorage(1000), writer=ReservoirWriter(seed=0),
+            ...     sampler=RandomSampler())
+            >>> mer = MetaExperienceReplay(MSELoss(), rb, inner_lr=0.03,
+            ...     meta_optimizer=lambda params: torch.optim.Adam(params, lr=1e-3))
+            >>> _ = torch.manual_seed(0)
+            >>> for _ in range(2):  # two collections of 40 transitions, 3 updates each
+            ...     collected = TensorDict({"x": torch.randn(40, 3), "y": torch.randn(40, 1)}, [40])
+            ...     for out in mer.update_from(collected, num_updates=3, batch_size=16):
+            ...         assert len(rb) in (0, 40)  # never extended during the updates
+            >>> len(rb), int(out["num_memory_batches"])
+            (80, 1)
+        """
+        if collected.ndim != 1:
+            raise ValueError(
+                "update_from expects flat collected data (ndim=1), got batch_size="
+                f"{collected.batch_size}; use collected.reshape(-1)."
+            )
+        if not isinstance(num_updates, int) or isinstance(num_updates, bool) or num_updates < 0:
+            raise ValueError(f"num_updates must be an int >= 0, got {num_updates!r}.")
+        check_positive_int("batch_size", batch_size)
+        if num_updates and not collected.shape[0]:
+            raise ValueError("update_from got no collected data to draw current batches from.")
+        if target_updater is not None and not callable(getattr(target_updater, "step", None)):
+            raise TypeError(
+                "target_updater must be None or have a step() method (e.g. torchrl's "
+                f"SoftUpdate), got {type(target_updater).__name__}."
+            )
+        return self._update_from(collected, num_updates, batch_size, target_updater)
+
+    def _update_from(
+        self,
+        collected: TensorDictBase,
+        num_updates: int,
+        batch_size: int,
+        target_updater: _Steppable | None,
+    ) -> Iterator[TensorDictBase]:
+        for _ in range(num_updates):
+            index = torch.randint(collected.shape[0], (batch_size,), device=collected.device)
+            out = self._meta_update(collected[index])
+            if target_updater is not None:
+                target_updater.step()
+            yield out
+        if collected.shape[0]:
+            self.replay_buffer.extend(collected)  # after the updates (Algorithm 1)
+
+    @torch.enable_grad()
+    def _meta_update(self, batch: TensorDictBase) -> TensorDictBase:
+        """:meth:`update` without the buffer extension."""
         if batch.ndim != 1:
             raise ValueError(
                 f"MER expects a flat current batch (ndim=1), got batch_size={batch.batch_size}; "
@@ -349,8 +487,6 @@ class MetaExperienceReplay:
             log.update_skipped = True  # nothing was applied
         if self.meta_optimizer is not None and not log.update_skipped:
             self._outer_step(start)
-        if self.extend_buffer:
-            self.replay_buffer.extend(batch)
         return log.result(step_norm)
 
     def _reptile_inner_batch(
