@@ -45,7 +45,8 @@ from torchrl.envs import (  # noqa: E402
 )
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal  # noqa: E402
 
-from torchrl_options.modules import make_option_agent, make_option_env  # noqa: E402
+from torchrl_options.envs import make_option_env  # noqa: E402
+from torchrl_options.modules import make_option_agent  # noqa: E402
 
 # Process CPU time, not wall time: one thread, no waiting on I/O, so CPU time is the cost of
 # a frame and is much less disturbed than wall time by other jobs on a shared machine.

@@ -6,10 +6,10 @@ change both agents alike --, 256 x 2 networks, auto-tuned alpha), same seed, one
 process. Prints the evaluation return (deterministic policy, 1000-step episodes) during
 training and at the end. Goal (issue 4): SOC average evaluation return >= 800.
 
-SOC uses the option modules of ``torchrl_options.modules``: ``make_option_env`` (CatTensors,
-DoubleToFloat, InitTracker and the ``option`` TensorDictPrimer), per-option dense actors,
-MLP critic/termination heads and the epsilon-greedy call-and-return ``OptionSelector``, whose
-live ``eps`` the loss reads.
+SOC runs in ``torchrl_options.envs.make_option_env`` (CatTensors, DoubleToFloat, InitTracker
+and the ``option`` TensorDictPrimer) with the option modules of ``torchrl_options.modules``:
+per-option dense actors, MLP critic/termination heads and the epsilon-greedy call-and-return
+``OptionSelector``, whose live ``eps`` the loss reads.
 
     python benchmarks/soc_cartpole.py                   # both agents, 30k frames each
     python benchmarks/soc_cartpole.py --agents soc      # one agent
@@ -35,11 +35,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator  # noqa: E402
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
+from torchrl_options.envs import make_option_env  # noqa: E402
 from torchrl_options.modules import (  # noqa: E402
     OptionSelector,
     make_intra_option_actor,
     make_intra_option_critic,
-    make_option_env,
     make_option_policy,
     make_option_value_critic,
     make_termination_head,

@@ -9,7 +9,7 @@ evaluated on every task seen so far and on the next one. ``algo=`` picks the lea
 * ``soc_moe`` — SOC whose intra-option policies are one Mixture of Experts with a gate per option;
 * ``soc_moe_mer`` — SOC + MoE + MER, the paper's method (the default).
 
-``modular=true`` swaps the option heads for the modular option critic (paper §4.3).
+``modular=true`` swaps the option heads for the modular option-critic network (paper §4.3).
 
 Usage::
 

@@ -38,18 +38,18 @@ from torchrl_options.envs import (
     ContinualSchedule,
     Mode,
     make_hidden_mode_env,
+    make_option_primer,
     parse_mode,
     parse_modes,
 )
 from torchrl_options.modules import (
+    OptionSelector,
     make_intra_option_critic,
     make_modular_option_heads,
     make_option_agent,
     make_option_policy,
+    make_squashed_gaussian_actor,
 )
-from torchrl_options.modules.option_actor import squashed_gaussian_actor
-from torchrl_options.modules.option_selector import OptionSelector
-from torchrl_options.modules.option_state import make_option_primer
 from torchrl_options.objectives import SoftOptionCriticLoss
 from torchrl_options.objectives.update_step import compile_kwargs
 
@@ -363,7 +363,7 @@ def _sac_actor(obs_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
         NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
     )
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
-    return squashed_gaussian_actor(module, action_spec)
+    return make_squashed_gaussian_actor(module, action_spec)
 
 
 def _sac_qvalue(obs_dim: int, action_dim: int, hidden: int) -> TensorDictModule:

@@ -1,12 +1,24 @@
-"""Argument and spec checks shared by modules, envs and objectives: specs to widths, clear errors."""
+"""Argument and spec checks shared by modules, envs and objectives: specs to widths, clear errors.
+
+It also builds the one spec that both ``envs`` and ``modules`` need, the option carried across
+steps (:func:`make_option_primer`): the env appends it, the option selector offers it as its
+``make_tensordict_primer``, and neither subpackage imports the other.
+"""
 
 from __future__ import annotations
 
 import torch
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Composite, TensorSpec
+from torchrl.data import Bounded, Categorical, Composite, TensorSpec
+from torchrl.envs import TensorDictPrimer
 
-__all__ = ["feature_dim", "check_action_spec", "check_positive_int"]
+__all__ = [
+    "feature_dim",
+    "check_action_spec",
+    "check_num_options",
+    "check_positive_int",
+    "make_option_primer",
+]
 
 
 def check_positive_int(name: str, value) -> int:
@@ -14,6 +26,29 @@ def check_positive_int(name: str, value) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
     return value
+
+
+def check_num_options(num_options: int) -> int:
+    """Validates ``num_options`` (an int >= 1) and returns it."""
+    return check_positive_int("num_options", num_options)
+
+
+def make_option_primer(num_options: int, *, option_key: NestedKey = "option") -> TensorDictPrimer:
+    """A ``TensorDictPrimer`` that carries the current option ``option`` (``[*B]`` int64) across steps.
+
+    Reset value 0; the policy re-selects on ``is_init`` anyway. Public as
+    :func:`torchrl_options.envs.make_option_primer` (the key layout is described in
+    :mod:`torchrl_options.envs.builders`) and as ``OptionSelector.make_tensordict_primer``.
+
+    Examples:
+        >>> from torchrl.envs import Compose, DMControlEnv, InitTracker, TransformedEnv
+        >>> env = TransformedEnv(DMControlEnv("cartpole", "balance"), Compose(InitTracker(), make_option_primer(4)))
+        >>> env.reset()["option"]
+        tensor(0)
+    """
+    check_num_options(num_options)
+    spec = Composite({option_key: Categorical(num_options, shape=(), dtype=torch.int64)})
+    return TensorDictPrimer(spec, default_value=0, expand_specs=True)
 
 
 def feature_dim(spec: TensorSpec | int, key: NestedKey, name: str) -> int:

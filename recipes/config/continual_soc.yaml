@@ -8,7 +8,7 @@ defaults:
   - sequence: default    # the env.tasks of recipes/config/sequence/<name>.yaml (sequence=reversed_actuator)
 
 algo: soc_moe_mer        # sac | sac_mer | soc | soc_moe | soc_moe_mer (the paper's method)
-modular: false           # modular option critic (paper §4.3): per-component gates at every layer
+modular: false           # modular option-critic network (paper §4.3): per-component gates at every layer
 seed: 0
 device: cpu              # networks, loss, replay storage, collector and envs (cuda, cuda:1, ...)
 num_threads: 1          # torch threads (small networks: 1 is fastest on CPU)

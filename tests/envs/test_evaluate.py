@@ -8,9 +8,13 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_options.envs import episode_returns, evaluate_modes, make_hidden_mode_env
+from torchrl_options.envs import (
+    episode_returns,
+    evaluate_modes,
+    make_hidden_mode_env,
+    make_option_primer,
+)
 from torchrl_options.modules import make_option_agent
-from torchrl_options.modules.option_state import make_option_primer
 
 MODES = ["cartpole-balance", "cartpole-swingup"]
 

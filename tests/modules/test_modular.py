@@ -7,19 +7,19 @@ from torchrl.data import Bounded
 
 from torchrl_options.modules import (
     MixtureOfExperts,
-    ModularOptionCritic,
     OptionSelector,
     make_modular_option_heads,
     make_option_policy,
     make_option_value_critic,
 )
+from torchrl_options.modules.modular import ModularOptionNetwork
 
 N, OBS, ACT, CELLS, K, L = 3, 5, 1, 8, 6, 2
 ACTION = Bounded(-1.0, 1.0, shape=(ACT,))
 
 
 def _net(sharing="components", **kw):
-    return ModularOptionCritic(
+    return ModularOptionNetwork(
         OBS, ACT, N, sharing=sharing, num_layers=L, num_cells=CELLS, num_experts=K, k=2, **kw
     )
 
@@ -129,6 +129,6 @@ def test_bad_arguments_raise(kwargs, match):
     base = {"sharing": "components", "num_layers": L}
     base.update(kwargs)
     with pytest.raises(ValueError, match=match):
-        ModularOptionCritic(OBS, ACT, N, num_cells=CELLS, num_experts=K, **base)
+        ModularOptionNetwork(OBS, ACT, N, num_cells=CELLS, num_experts=K, **base)
     with pytest.raises(ValueError, match="num_options must be"):
-        ModularOptionCritic(OBS, ACT, 0)
+        ModularOptionNetwork(OBS, ACT, 0)

@@ -133,12 +133,12 @@ def test_auto_dispatch_runs_every_expert_only_where_that_is_faster(
 
 
 def test_the_modular_network_dispatches_automatically_unless_told():
-    from torchrl_options.modules import ModularOptionCritic
+    from torchrl_options.modules.modular import ModularOptionNetwork
 
-    auto = ModularOptionCritic(5, 1, 2, num_cells=8, num_experts=16)
+    auto = ModularOptionNetwork(5, 1, 2, num_cells=8, num_experts=16)
     assert {m.dispatch for m in auto.moe_layers()} == {"dense"}
-    told = ModularOptionCritic(5, 1, 2, num_cells=8, num_experts=16,
-                               moe_kwargs={"dispatch": "sparse"})  # fmt: skip
+    told = ModularOptionNetwork(5, 1, 2, num_cells=8, num_experts=16,
+                                moe_kwargs={"dispatch": "sparse"})  # fmt: skip
     assert {m.dispatch for m in told.moe_layers()} == {"sparse"}
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchrl_options.modules import OptionMoE, OptionwiseMLP
+from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
 
 
 def test_optionwise_linear_hand_computed():

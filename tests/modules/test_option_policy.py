@@ -19,11 +19,11 @@ from torchrl.envs import (
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_options.envs import make_option_env
 from torchrl_options.modules import (
     OptionSelector,
     make_intra_option_actor,
     make_option_agent,
-    make_option_env,
     make_option_policy,
     make_option_value_critic,
     make_termination_head,

@@ -6,7 +6,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule
 
-from torchrl_options.modules import OptionSelector, epsilon_greedy_probs
+from torchrl_options.modules import OptionSelector
+from torchrl_options.modules.option_selector import epsilon_greedy_probs
 
 
 def _td(q, beta, prev, is_init):

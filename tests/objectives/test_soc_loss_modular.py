@@ -1,4 +1,4 @@
-"""SoftOptionCriticLoss over the modular option critic (paper §4.3): one expert bank per layer
+"""SoftOptionCriticLoss over the modular option-critic network (paper §4.3): one expert bank per layer
 shared by the inter-option values, the intra-option policies and the terminations.
 
 What the collector acts with must be what the losses train: Q_psi of the option selector is the

@@ -8,7 +8,13 @@ from torchrl_options.envs.access import (
     mode_state_dict,
     unwrap_env,
 )
-from torchrl_options.envs.builders import make_dm_control_env, make_hidden_mode_env
+from torchrl_options.envs.builders import (
+    make_dm_control_env,
+    make_hidden_mode_env,
+    make_option_env,
+    make_option_env_transforms,
+    make_option_primer,
+)
 from torchrl_options.envs.evaluate import episode_returns, eval_mode, evaluate_modes
 from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
 from torchrl_options.envs.mode_chain import ModeChain, check_prior, check_transition_matrix
@@ -51,6 +57,9 @@ __all__ = [
     "load_mode_state_dict",
     "make_dm_control_env",
     "make_hidden_mode_env",
+    "make_option_env",
+    "make_option_env_transforms",
+    "make_option_primer",
     "mode_state_dict",
     "parse_mode",
     "parse_modes",

@@ -78,37 +78,36 @@ def _started(base: EnvBase) -> EnvBase:
     return base
 
 
-def env_mode_names(env: EnvBase) -> list[str]:
-    """Mode names of a (possibly transformed / batched) hidden-mode env."""
+def _call_mode_transforms(env: EnvBase, method: str) -> tuple[bool, list[Any]]:
+    """``method()`` of the env's hidden-mode transform(s): ``(batched, one result per worker)``.
+
+    ``SerialEnv`` workers are reached in this process, ``ParallelEnv`` workers through the
+    env's dispatch of the transform's mode API (see :class:`~torchrl_options.envs.TaskSwitch`).
+    """
     base = _started(unwrap_env(env))
     if isinstance(base, SerialEnv):
-        return find_mode_transform(base._envs[0]).mode_names
+        return True, [getattr(find_mode_transform(worker), method)() for worker in base._envs]
     if isinstance(base, ParallelEnv):
-        return base.get_mode_names()[0]
-    return find_mode_transform(env).mode_names
+        return True, list(getattr(base, method)())
+    return False, [getattr(find_mode_transform(env), method)()]
+
+
+def env_mode_names(env: EnvBase) -> list[str]:
+    """Mode names of a (possibly transformed / batched) hidden-mode env."""
+    return _call_mode_transforms(env, "get_mode_names")[1][0]
 
 
 def env_fixed_mode(env: EnvBase) -> int | None:
     """Fixed mode of the env (of its first worker when batched)."""
-    base = _started(unwrap_env(env))
-    if isinstance(base, SerialEnv):
-        return find_mode_transform(base._envs[0]).fixed_mode
-    if isinstance(base, ParallelEnv):
-        return base.get_fixed_mode()[0]
-    return find_mode_transform(env).fixed_mode
+    return _call_mode_transforms(env, "get_fixed_mode")[1][0]
 
 
 def mode_state_dict(env: EnvBase) -> dict[str, Any]:
     """Switching state of the env's hidden-mode transform, ``{"worker<i>": ...}`` when batched."""
-    base = _started(unwrap_env(env))
-    if isinstance(base, SerialEnv):
-        return {
-            f"worker{i}": find_mode_transform(worker).get_mode_state()
-            for i, worker in enumerate(base._envs)
-        }
-    if isinstance(base, ParallelEnv):
-        return {f"worker{i}": state for i, state in enumerate(base.get_mode_state())}
-    return find_mode_transform(env).get_mode_state()
+    batched, states = _call_mode_transforms(env, "get_mode_state")
+    if not batched:
+        return states[0]
+    return {f"worker{i}": state for i, state in enumerate(states)}
 
 
 def load_mode_state_dict(env: EnvBase, state: dict[str, Any]) -> None:

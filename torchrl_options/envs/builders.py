@@ -1,9 +1,28 @@
-"""Builders of ready-to-train TorchRL envs over dm_control (hidden-mode or single task).
+"""Builders of ready-to-train TorchRL envs over dm_control: hidden-mode, single task, option state.
 
 The output follows DESIGN.md §3: ``observation`` (float32, the dm_control dict concatenated
 by ``CatTensors`` + ``DoubleToFloat``), ``mode`` (int64, hidden, outside ``observation``),
 ``is_init`` (``InitTracker``) and ``step_count`` (``StepCounter``, truncation at
-``max_episode_steps``).
+``max_episode_steps``). Every builder here makes this one chain of transforms (the option
+env adds the option primer and drops the step counter when it has no step limit).
+
+The option as a recurrent state (:func:`make_option_primer`, :func:`make_option_env`), checked
+against torchrl 0.14.1's ``Collector.rollout``:
+
+1. ``TensorDictPrimer`` declares ``option`` (``[*B]`` int64) in the state and observation
+   specs and sets it to 0 on reset; ``InitTracker`` marks the first step with ``is_init``.
+2. The policy reads the root ``option`` as ``w_{t-1}`` and *replaces* it (``td.set``, no
+   in-place write) with ``w_t`` before ``env.step``; the collector's carrier is the same
+   tensordict the policy wrote into, so the stored transition holds ``option = w_t``, the
+   option that produced ``action``.
+3. ``env.step`` runs ``TensorDictPrimer._step``, which copies the root ``option`` (``w_t``) to
+   ``("next", "option")`` because the base env does not write it; ``step_mdp`` moves it to
+   the root of the next carrier, where the policy reads it as the previous option.
+
+So one key suffices: ``option`` at the root is ``w_t`` and ``("next", "option")`` is ``w_t``
+too (what the next step starts from). No ``prev_option`` key is stored; whether the option
+was re-selected at t is ``option_terminated | is_init`` (written by the ``OptionSelector`` of
+:mod:`torchrl_options.modules`).
 """
 
 from __future__ import annotations
@@ -13,6 +32,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from tensordict.utils import NestedKey
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -27,12 +47,19 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-from torchrl_options._specs import check_positive_int
+from torchrl_options._specs import check_positive_int, make_option_primer
 from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
 from torchrl_options.envs.modes import Mode, available_tasks, parse_modes
 from torchrl_options.envs.schedule import ContinualSchedule
 
-__all__ = ["make_hidden_mode_env", "make_dm_control_env", "check_time_limit"]
+__all__ = [
+    "make_hidden_mode_env",
+    "make_dm_control_env",
+    "make_option_env",
+    "make_option_env_transforms",
+    "make_option_primer",
+    "check_time_limit",
+]
 
 
 def check_time_limit(time_limit: Any) -> float | None:
@@ -74,8 +101,14 @@ def _standard_transforms(
     ]
 
 
-def _dm_control_keys(env: EnvBase) -> list[str]:
-    return sorted(env.observation_spec.keys())
+def _observation_keys(
+    env: EnvBase, *, observable_mode: bool = False, mode_key: str | None = None
+) -> list[str]:
+    """The dm_control observation keys of ``env`` to concatenate: sorted (TorchRL's
+    ``CatTensors`` default order), without the hidden-mode entries, the oracle one-hot last."""
+    hidden = {mode_key, MODE_ONE_HOT_KEY}
+    keys = [key for key in sorted(env.observation_spec.keys()) if key not in hidden]
+    return keys + ([MODE_ONE_HOT_KEY] if observable_mode else [])
 
 
 def _hidden_mode_worker(
@@ -94,8 +127,7 @@ def _hidden_mode_worker(
     )
     transforms: list[Transform] = [HiddenModeTransform(modes, **transform_kwargs)]
     if standard is not None:
-        extra = [MODE_ONE_HOT_KEY] if transform_kwargs["observable_mode"] else []
-        obs_keys = [*_dm_control_keys(base), *extra]
+        obs_keys = _observation_keys(base, observable_mode=transform_kwargs["observable_mode"])
         transforms += _standard_transforms(obs_keys, **standard)
     return TransformedEnv(base, Compose(*transforms))
 
@@ -189,9 +221,7 @@ def make_hidden_mode_env(
         env = create_env(standard=standard)
     else:
         base_env = _batch(create_env, num_workers, serial)
-        hidden = {mode_key, MODE_ONE_HOT_KEY}
-        obs_keys = [k for k in _dm_control_keys(base_env) if k not in hidden]
-        obs_keys += [MODE_ONE_HOT_KEY] if observable_mode else []
+        obs_keys = _observation_keys(base_env, observable_mode=observable_mode, mode_key=mode_key)
         env = TransformedEnv(base_env, Compose(*_standard_transforms(obs_keys, **standard)))
     if seed is not None:
         env.set_seed(seed)
@@ -229,9 +259,84 @@ def make_dm_control_env(
     create_env = functools.partial(DMControlEnv, domain, task, frame_skip=frame_skip, device=device)
     base_env = _batch(create_env, num_workers, serial)
     transforms = _standard_transforms(
-        _dm_control_keys(base_env), observation_key, max_episode_steps
+        _observation_keys(base_env), observation_key, max_episode_steps
     )
     env = TransformedEnv(base_env, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def make_option_env_transforms(
+    observation_keys: Sequence[NestedKey],
+    num_options: int,
+    *,
+    max_steps: int | None = None,
+    observation_key: NestedKey = "observation",
+    option_key: NestedKey = "option",
+) -> Compose:
+    """``CatTensors -> DoubleToFloat -> InitTracker -> [StepCounter] -> option primer``.
+
+    The chain of :func:`make_dm_control_env`, the step counter only with ``max_steps``, and the
+    option carried across steps (:func:`make_option_primer`).
+
+    Args:
+        observation_keys: the dm_control observation entries to concatenate (e.g.
+            ``["position", "velocity"]``).
+        num_options: number of options ``n >= 1``.
+
+    Keyword Args:
+        max_steps: when given, a ``StepCounter(max_steps)`` truncates episodes (short episodes
+            for tests and debugging).
+        observation_key: the concatenated observation key.
+        option_key: the option key carried by the primer.
+
+    Examples:
+        >>> from torchrl.envs import DMControlEnv, TransformedEnv
+        >>> base = DMControlEnv("cartpole", "balance")
+        >>> env = TransformedEnv(base, make_option_env_transforms(["position", "velocity"], 4))
+        >>> td = env.reset()
+        >>> td["observation"].shape, td["option"].dtype, bool(td["is_init"])
+        (torch.Size([5]), torch.int64, True)
+    """
+    if not observation_keys:
+        raise ValueError("observation_keys must name at least one observation entry.")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}.")
+    # sorted (CatTensors' default order, as in every builder here), nested keys as tuples
+    obs_keys = sorted(observation_keys, key=lambda key: (key,) if isinstance(key, str) else key)
+    transforms = _standard_transforms(obs_keys, observation_key, max_steps)
+    if max_steps is None:  # no step limit: no step counter (nor ``step_count``) either
+        transforms = [t for t in transforms if not isinstance(t, StepCounter)]
+    return Compose(*transforms, make_option_primer(num_options, option_key=option_key))
+
+
+def make_option_env(
+    env: EnvBase,
+    num_options: int,
+    *,
+    max_steps: int | None = None,
+    observation_key: NestedKey = "observation",
+    option_key: NestedKey = "option",
+) -> TransformedEnv:
+    """Wraps a dm_control env (or a batch of them) with :func:`make_option_env_transforms`.
+
+    Every observation entry of ``env`` is concatenated into ``observation_key``.
+
+    Examples:
+        >>> from torchrl.envs import DMControlEnv, SerialEnv
+        >>> env = make_option_env(SerialEnv(2, lambda: DMControlEnv("cartpole", "balance")), 4, max_steps=10)
+        >>> env.reset()["option"].shape
+        torch.Size([2])
+    """
+    observation_keys = [key for key in env.observation_spec.keys(True, True)]
+    return TransformedEnv(
+        env,
+        make_option_env_transforms(
+            observation_keys,
+            num_options,
+            max_steps=max_steps,
+            observation_key=observation_key,
+            option_key=option_key,
+        ),
+    )

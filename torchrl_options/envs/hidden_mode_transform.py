@@ -173,17 +173,12 @@ class HiddenModeTransform(Transform):
     # ------------------------------------------------------------------ attaching to an env
     def set_container(self, container: Transform | EnvBase) -> None:
         super().set_container(container)
-        env = self._env_container()
+        try:
+            env = self.container  # the env holding this transform, through Compose layers
+        except ValueError:  # torchrl 0.14.1 raises while no env holds the Compose yet
+            return
         if env is not None:
             self._attach(env)
-
-    def _env_container(self) -> EnvBase | None:
-        """The env holding this transform (through Compose layers), ``None`` while detached."""
-        node: Any = self
-        while node is not None and not isinstance(node, EnvBase):
-            ref = node.__dict__.get("_container")
-            node = ref() if ref is not None else None
-        return node
 
     def _attach(self, env: EnvBase) -> None:
         base = env

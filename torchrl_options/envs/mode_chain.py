@@ -109,7 +109,7 @@ class ModeChain:
             raise ValueError(f"step_switch_prob must be in [0, 1], got {step_switch_prob}.")
         self.switch_at_reset = bool(switch_at_reset)
         self.step_switch_prob = step_switch_prob
-        # Cumulative rows: one uniform draw + searchsorted is ~10x cheaper than rng.choice.
+        # Cumulative rows: one uniform draw + searchsorted, much cheaper than rng.choice.
         self._cumulative = np.cumsum(self.transition_matrix, axis=1)
         self._cumulative_prior = np.cumsum(self.prior)
         self.current_mode: int | None = None

@@ -141,7 +141,7 @@ class ExpertBank(nn.Module):
         w2 = self._gather(self.weight2, flat)
         b2 = self._gather(self.bias2, flat).unsqueeze(1)
         x_rep = x.unsqueeze(1).expand(n, k, self.in_features).reshape(n * k, 1, self.in_features)
-        # baddbmm: bias and product in one kernel (10% of this call at batch 1).
+        # baddbmm: bias and product in one kernel.
         hidden = self.activation(torch.baddbmm(b1, x_rep, w1))
         out = torch.baddbmm(b2, hidden, w2)
         return out.view(n, k, self.out_features)

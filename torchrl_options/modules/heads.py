@@ -18,8 +18,8 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MLP
 
-from torchrl_options._specs import check_action_spec, feature_dim
-from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
+from torchrl_options._specs import check_action_spec, check_num_options, feature_dim
+from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
 
 __all__ = [
     "OptionHeadNet",
@@ -118,7 +118,7 @@ def option_head_module(
     net: nn.Module, in_keys: list[NestedKey], out_key: NestedKey, num_options: int
 ) -> TensorDictModule:
     """A head's ``TensorDictModule``, carrying ``num_options`` for the policy builders' checks
-    (also used for the modular option critic's heads)."""
+    (also used for the modular network's heads)."""
     module = TensorDictModule(net, in_keys=in_keys, out_keys=[out_key])
     module.num_options = num_options
     return module

@@ -1,4 +1,4 @@
-"""Modular option critic (paper §4.3): per-layer shared expert banks, a gate per component and layer.
+"""Modular option-critic network (paper §4.3): shared expert banks per layer, a gate per component.
 
 "At each layer a shared set of modules that are shared among each component. Then for each
 component pi_Omega, pi_w, and beta_w we learn a gating network specific to each component at
@@ -25,13 +25,18 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor
 
-from torchrl_options._specs import check_action_spec, check_positive_int, feature_dim
+from torchrl_options._specs import (
+    check_action_spec,
+    check_num_options,
+    check_positive_int,
+    feature_dim,
+)
 from torchrl_options.modules.heads import option_head_module
 from torchrl_options.modules.moe import MixtureOfExperts
 from torchrl_options.modules.option_actor import option_actor_from_net
-from torchrl_options.modules.option_networks import OptionwiseMLP, check_num_options
+from torchrl_options.modules.option_networks import OptionwiseMLP
 
-__all__ = ["ModularOptionCritic", "ModularOptionHeads", "make_modular_option_heads", "COMPONENTS"]
+__all__ = ["ModularOptionNetwork", "ModularOptionHeads", "make_modular_option_heads", "COMPONENTS"]
 
 
 Sharing = Literal["components", "options", "none"]
@@ -99,14 +104,17 @@ class _PolicyNet(nn.Module):
         return self.param_extractor(self.readout(self.trunk(observation, option), option))
 
 
-class ModularOptionCritic(nn.Module):
-    """The modular option critic network of paper §4.3 (see the module docstring).
+class ModularOptionNetwork(nn.Module):
+    """The whole modular option-critic network of paper §4.3 (see the module docstring).
 
-    Every component reads the observation; layer ``l`` maps width ``d_{l-1}`` to ``num_cells``
-    with a MoE (experts ``Linear -> ReLU -> Linear``, hidden ``expert_hidden``) followed by a
-    ReLU; a per-gate linear readout gives the component's output (``n`` inter-option values,
-    ``2 * action_dim`` Gaussian parameters, one termination logit). Readouts are per gate and
-    never shared: sharing happens in the expert banks.
+    It holds the agent's components, not a critic alone: the inter-option values ``Q_psi``,
+    the intra-option policies ``pi_w`` and the terminations ``beta_w`` (those of
+    ``components``). Every component reads the observation; layer ``l`` maps width
+    ``d_{l-1}`` to ``num_cells`` with a MoE (experts ``Linear -> ReLU -> Linear``, hidden
+    ``expert_hidden``) followed by a ReLU; a per-gate linear readout gives the component's
+    output (``n`` inter-option values, ``2 * action_dim`` Gaussian parameters, one
+    termination logit). Readouts are per gate and never shared: sharing happens in the expert
+    banks.
 
     Args:
         observation_dim: observation width.
@@ -124,8 +132,8 @@ class ModularOptionCritic(nn.Module):
         expert_hidden: hidden width inside each expert. Defaults to ``num_cells``.
         noisy_gating: noisy top-k in training mode. Defaults to ``True``.
         moe_kwargs: extra :class:`MixtureOfExperts` arguments. ``dispatch`` defaults to
-            ``"auto"`` here (dense up to 64 experts: a modular update at K=16 is 3.6x faster
-            than with per-sample weight gathers, most of them under the critics' vmap).
+            ``"auto"`` here (dense up to 64 experts: faster for this network's update than
+            per-sample weight gathers, most of them under the critics' vmap).
 
     Attributes:
         banks: ``{"shared": layers}`` (``"components"``), ``{component: layers}`` (``"options"``)
@@ -135,7 +143,7 @@ class ModularOptionCritic(nn.Module):
 
     Examples:
         >>> import torch
-        >>> net = ModularOptionCritic(5, 1, num_options=3, num_layers=2, num_cells=16, num_experts=8)
+        >>> net = ModularOptionNetwork(5, 1, num_options=3, num_layers=2, num_cells=16, num_experts=8)
         >>> net.num_gates  # 1 (option values) + 3 (policies) + 3 (terminations)
         7
         >>> obs = torch.randn(4, 5)
@@ -237,9 +245,9 @@ class ModularOptionCritic(nn.Module):
 
 @dataclass
 class ModularOptionHeads:
-    """TensorDict modules over one :class:`ModularOptionCritic` (``None`` for absent components)."""
+    """TensorDict modules over one :class:`ModularOptionNetwork` (``None`` for absent components)."""
 
-    network: ModularOptionCritic
+    network: ModularOptionNetwork
     actor: ProbabilisticActor | None
     termination: TensorDictModule | None
     option_value_critic: TensorDictModule | None
@@ -265,7 +273,7 @@ def make_modular_option_heads(
     termination_key: NestedKey = "termination_prob",
     option_value_key: NestedKey = "option_value",
 ) -> ModularOptionHeads:
-    """Builds a :class:`ModularOptionCritic` and its components as drop-in heads.
+    """Builds a :class:`ModularOptionNetwork` and its components as drop-in heads.
 
     ``actor`` has the contract of :func:`make_intra_option_actor`, ``termination`` of
     :func:`make_termination_head`, ``option_value_critic`` of :func:`make_option_value_critic`;
@@ -286,7 +294,7 @@ def make_modular_option_heads(
     action_spec = check_action_spec(action_spec)
     observation_dim = feature_dim(observation_spec, observation_key, "observation_spec")
     action_dim = int(action_spec.shape[-1])
-    network = ModularOptionCritic(
+    network = ModularOptionNetwork(
         observation_dim,
         action_dim,
         num_options,

@@ -2,7 +2,7 @@
 
 ``y = sum_k g_k(x) e_k(x)``: one :class:`~torchrl_options.modules.experts.ExpertBank` serves
 ``num_gates`` gates; a per-sample ``gate_index`` (the option, or the component in the modular
-option critic) picks which gate routes that sample. Sparse gates dispatch only the selected
+option-critic network) picks which gate routes that sample. Sparse gates dispatch only the selected
 experts, so the cost of a forward/backward follows ``k``, not the number of experts.
 """
 
@@ -59,9 +59,8 @@ class MixtureOfExperts(nn.Module):
         dispatch: ``"sparse"`` runs only the selected experts (their weights gathered per
             sample); ``"dense"`` runs every expert and weights them (the same output up to float
             rounding); ``"auto"``: dense for ``num_experts <= 64`` without ``sparse_grad``,
-            where it is measured faster (``benchmarks/moe_scaling.py``: 5x at K=8, 1.2x at
-            K=64 on the CPU; 3.6x for a modular option critic's update at K=16), sparse
-            otherwise. The softmax gate is always dense. Defaults to ``"sparse"``.
+            where ``benchmarks/moe_scaling.py`` measures it faster (also for the update of a
+            modular option-critic network), sparse otherwise. The softmax gate is always dense. Defaults to ``"sparse"``.
         sparse_grad: sparse expert gradients (see :class:`ExpertBank`). Defaults to ``False``.
         activation_class: expert hidden activation. Defaults to ``nn.ReLU``.
         importance_weight, load_weight: weights of the balancing loss terms.

@@ -17,14 +17,14 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_options._specs import check_action_spec, feature_dim
-from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP, check_num_options
+from torchrl_options._specs import check_action_spec, check_num_options, feature_dim
+from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
 
 __all__ = [
     "IntraOptionPolicyNet",
     "make_intra_option_actor",
     "option_actor_from_net",
-    "squashed_gaussian_actor",
+    "make_squashed_gaussian_actor",
 ]
 
 
@@ -189,10 +189,11 @@ def option_actor_from_net(
 ) -> ProbabilisticActor:
     """The intra-option actor around ``net: (observation, option) -> (loc, scale)``.
 
-    Shared by :func:`make_intra_option_actor` and the modular option critic's policy head.
+    Shared by :func:`make_intra_option_actor` and the policy head of the modular network
+    (:func:`~torchrl_options.modules.make_modular_option_heads`).
     """
     module = TensorDictModule(net, in_keys=[observation_key, option_key], out_keys=["loc", "scale"])
-    return squashed_gaussian_actor(
+    return make_squashed_gaussian_actor(
         module,
         action_spec,
         action_key=action_key,
@@ -201,7 +202,7 @@ def option_actor_from_net(
     )
 
 
-def squashed_gaussian_actor(
+def make_squashed_gaussian_actor(
     module: TensorDictModule,
     action_spec: TensorSpec,
     *,
@@ -211,7 +212,7 @@ def squashed_gaussian_actor(
 ) -> ProbabilisticActor:
     """TorchRL's ``ProbabilisticActor`` with a ``TanhNormal`` over ``module``'s ``loc``/``scale`` (eq. 16).
 
-    Shared by :func:`make_intra_option_actor`, the modular option critic's policy head and the
+    Shared by :func:`make_intra_option_actor`, the modular network's policy head and the
     recipe's SAC baseline (which passes no ``num_options``). ``num_options`` and
     ``observation_dim``, when given, are recorded on the actor for the option builders' checks.
     """

@@ -13,23 +13,11 @@ import math
 import torch
 from torch import nn
 
-from torchrl_options._specs import check_positive_int
+from torchrl_options._indexing import gather_option
+from torchrl_options._specs import check_num_options
 from torchrl_options.modules.moe import MixtureOfExperts
 
-__all__ = ["OptionwiseMLP", "OptionMoE", "check_num_options"]
-
-
-def check_num_options(num_options: int) -> int:
-    """Validates ``num_options`` (an int >= 1) and returns it."""
-    return check_positive_int("num_options", num_options)
-
-
-def _gather_option(out: torch.Tensor, option: torch.Tensor) -> torch.Tensor:
-    """``out [*B, n, d]``, ``option [*B]`` (or ``[*B, 1]``) -> ``out[..., option, :]`` ``[*B, d]``."""
-    if option.shape == (*out.shape[:-2], 1):
-        option = option.squeeze(-1)
-    index = option.long().unsqueeze(-1).unsqueeze(-1).expand(*out.shape[:-2], 1, out.shape[-1])
-    return out.gather(-2, index).squeeze(-2)
+__all__ = ["OptionwiseMLP", "OptionMoE"]
 
 
 class OptionwiseMLP(nn.Module):
@@ -93,7 +81,7 @@ class OptionwiseMLP(nn.Module):
         h = torch.einsum("...i,nio->...no", x, self.weights[0]) + self.biases[0]
         for weight, bias in zip(self.weights[1:], self.biases[1:]):
             h = torch.einsum("...ni,nio->...no", self.activation(h), weight) + bias
-        return h if option is None else _gather_option(h, option)
+        return h if option is None else gather_option(h, option, dim=-2)
 
 
 class OptionMoE(nn.Module):

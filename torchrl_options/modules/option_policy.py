@@ -147,7 +147,7 @@ def make_option_policy(
     Examples:
         >>> from torchrl.envs import DMControlEnv
         >>> from torchrl.collectors import Collector
-        >>> from torchrl_options.modules import make_option_env
+        >>> from torchrl_options.envs import make_option_env
         >>> env = make_option_env(DMControlEnv("cartpole", "balance"), 4)
         >>> obs, act = env.observation_spec["observation"], env.action_spec
         >>> policy = make_option_policy(

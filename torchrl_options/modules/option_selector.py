@@ -18,9 +18,8 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
-from torchrl_options._specs import check_positive_int
-from torchrl_options.modules.option_networks import check_num_options
-from torchrl_options.modules.option_state import make_option_primer
+from torchrl_options._indexing import gather_option
+from torchrl_options._specs import check_num_options, check_positive_int, make_option_primer
 
 __all__ = ["OptionSelector", "epsilon_greedy_probs"]
 
@@ -56,11 +55,11 @@ class OptionSelector(EGreedyModule):
 
     Reads ``option_value`` (``Q_psi(s_t, .)``, ``[*B, n]``), ``termination_prob``
     (``beta(s_t)``, ``[*B, n]``), ``option`` (read as the previous option ``w_{t-1}``, carried
-    by :func:`make_option_primer`) and ``is_init`` (from ``InitTracker``); writes ``option``
-    (``w_t``, overwriting ``w_{t-1}`` at the root, so each transition stores the option that
-    produced its action) and ``option_terminated`` (``[*B]`` bool, ``w_{t-1}`` terminated at
-    ``s_t``; ``False`` on ``is_init``, where the option is re-selected because the episode
-    starts).
+    by :func:`~torchrl_options.envs.make_option_primer`) and ``is_init`` (from
+    ``InitTracker``); writes ``option`` (``w_t``, overwriting ``w_{t-1}`` at the root, so each
+    transition stores the option that produced its action) and ``option_terminated``
+    (``[*B]`` bool, ``w_{t-1}`` terminated at ``s_t``; ``False`` on ``is_init``, where the
+    option is re-selected because the episode starts).
 
     * ``RANDOM`` exploration (collection): ``terminated ~ Bernoulli(beta_{w_{t-1}}(s_t))``; where
       ``terminated | is_init`` a new option is drawn: uniform with probability ``eps``, else
@@ -145,7 +144,7 @@ class OptionSelector(EGreedyModule):
         self.eps.data.copy_(torch.maximum(self.eps_end, self.eps - decay))
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """The primer carrying ``option`` across steps (:func:`make_option_primer`).
+        """The primer carrying ``option`` across steps (``torchrl_options.envs.make_option_primer``).
 
         TorchRL's recurrent-module protocol: ``Collector(..., auto_register_policy_transforms=True)``
         appends it (and ``InitTracker``) to an env that lacks them.
@@ -182,7 +181,7 @@ class OptionSelector(EGreedyModule):
             is_init = is_init.reshape(batch_shape)
         if is_init.dtype != torch.bool:
             is_init = is_init.bool()
-        beta_prev = termination_prob.gather(-1, prev_option.unsqueeze(-1)).squeeze(-1)
+        beta_prev = gather_option(termination_prob, prev_option)
         greedy = option_value.argmax(-1)
         if exploration_type() in (ExplorationType.RANDOM, None):
             # *_like draws: same numbers as torch.rand(batch_shape), no size/device parsing.

@@ -8,6 +8,7 @@ from __future__ import annotations
 from torch import Tensor
 from torchrl.objectives.utils import distance_loss
 
+from torchrl_options._indexing import gather_option
 from torchrl_options.modules.option_selector import epsilon_greedy_probs
 
 __all__ = ["pick_option", "intra_option_bootstrap", "termination_objective", "critic_regression"]
@@ -15,8 +16,7 @@ __all__ = ["pick_option", "intra_option_bootstrap", "termination_objective", "cr
 
 def pick_option(values: Tensor, option: Tensor) -> Tensor:
     """``values [..., *B, n]`` at ``option [*B]`` -> ``[..., *B]`` (leading ensemble dims kept)."""
-    index = option.expand(*values.shape[:-1]).unsqueeze(-1)
-    return values.gather(-1, index).squeeze(-1)
+    return gather_option(values, option)
 
 
 def intra_option_bootstrap(

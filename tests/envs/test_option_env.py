@@ -4,7 +4,7 @@ import pytest
 import torch
 from torchrl.envs import DMControlEnv, SerialEnv, TransformedEnv
 
-from torchrl_options.modules import make_option_env, make_option_env_transforms, make_option_primer
+from torchrl_options.envs import make_option_env, make_option_env_transforms, make_option_primer
 
 
 @pytest.fixture(autouse=True)
