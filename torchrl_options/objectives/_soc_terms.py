@@ -11,12 +11,7 @@ from torchrl.objectives.utils import distance_loss
 from torchrl_options._indexing import gather_option
 from torchrl_options.modules.option_selector import epsilon_greedy_probs
 
-__all__ = ["pick_option", "intra_option_bootstrap", "termination_objective", "critic_regression"]
-
-
-def pick_option(values: Tensor, option: Tensor) -> Tensor:
-    """``values [..., *B, n]`` at ``option [*B]`` -> ``[..., *B]`` (leading ensemble dims kept)."""
-    return gather_option(values, option)
+__all__ = ["intra_option_bootstrap", "termination_objective", "critic_regression"]
 
 
 def intra_option_bootstrap(
@@ -56,7 +51,7 @@ def intra_option_bootstrap(
         policy_option_value = next_option_value
     pi_omega = epsilon_greedy_probs(policy_option_value, epsilon)
     switch_value = (pi_omega * next_option_value).sum(-1)
-    keep_value = pick_option(next_option_value, option)
+    keep_value = gather_option(next_option_value, option)
     return (1 - termination_prob) * keep_value + termination_prob * switch_value
 
 
@@ -71,7 +66,7 @@ def termination_objective(
 
     ``option_value`` must be detached; returns ``(loss [*B], advantage [*B])``.
     """
-    advantage = pick_option(option_value, option) - option_value.max(-1).values
+    advantage = gather_option(option_value, option) - option_value.max(-1).values
     return termination_prob * (advantage + termination_reg) * not_terminated, advantage
 
 

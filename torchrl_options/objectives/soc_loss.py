@@ -11,7 +11,7 @@ acts with) would never be trained. Here member 0 starts from the module's own in
 and the module's tensors are then pointed at member 0's storage.
 
 Tensors a critic shares with the actor or the termination network (the expert banks and gate
-tensors of the modular option critic, paper §4.3) are never copied: every ensemble member
+tensors of the modular option-critic network, paper §4.3) are never copied: every ensemble member
 reads the live tensor (:class:`_SharedTensor`), so the critic the collector acts with is
 exactly the loss's first member whatever the number of updates.
 """
@@ -32,6 +32,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
+from torchrl_options._indexing import gather_option
 from torchrl_options._specs import check_positive_int
 from torchrl_options.modules import MixtureOfExperts, moe_balancing_loss
 from torchrl_options.objectives._functional import cache_values as _cache_values
@@ -43,7 +44,6 @@ from torchrl_options.objectives._functional import (
 from torchrl_options.objectives._soc_terms import (
     critic_regression,
     intra_option_bootstrap,
-    pick_option,
     termination_objective,
 )
 
@@ -308,7 +308,7 @@ class SoftOptionCriticLoss(LossModule):
         action_spec: action spec for ``target_entropy="auto"``.
         balancing_coef: weight of the MoE balancing loss. Defaults to 0.01.
         separate_losses: what the critic losses train of the tensors a critic shares with the
-            actor or the termination network (the modular option critic's expert banks and
+            actor or the termination network (the modular option-critic network's expert banks and
             gates, paper §4.3). Shared tensors are never copied: every ensemble member of the
             critic reads the live tensor, so the module the option selector acts with is
             exactly :math:`Q_{\psi_1}` after any number of updates. With ``False`` (default)
@@ -835,11 +835,11 @@ class SoftOptionCriticLoss(LossModule):
         q_actor = self._vmap_intra(sampled_td, self._cached_detached_intra_params).get(
             keys.intra_option_value
         )
-        loss_actor = alpha * log_prob - pick_option(q_actor, option).min(0).values
+        loss_actor = alpha * log_prob - gather_option(q_actor, option).min(0).values
         with torch.no_grad():
             sampled_td.set(keys.action, action.detach())
             q_target = self._vmap_intra(sampled_td, self.target_intra_qvalue_network_params)
-            q_target = pick_option(q_target.get(keys.intra_option_value), option).min(0).values
+            q_target = gather_option(q_target.get(keys.intra_option_value), option).min(0).values
             inter_target = q_target - alpha * log_prob.detach()
         return log_prob, loss_actor, inter_target, balancing
 
@@ -853,12 +853,12 @@ class SoftOptionCriticLoss(LossModule):
         intra_pred = self._vmap_intra(
             data_td, self._online_critic_params("intra_qvalue_network")
         ).get(keys.intra_option_value)
-        intra_pred = pick_option(intra_pred, option)
+        intra_pred = gather_option(intra_pred, option)
         inter_now = self._vmap_inter(
             tensordict.select(*self.inter_qvalue_network.in_keys, strict=False),
             self._online_critic_params("inter_qvalue_network"),
         )
-        inter_pred = pick_option(inter_now.get(keys.option_value), option)
+        inter_pred = gather_option(inter_now.get(keys.option_value), option)
         return intra_pred, inter_pred
 
     @torch.no_grad()
@@ -896,7 +896,7 @@ class SoftOptionCriticLoss(LossModule):
                 f"{key} must have shape [*B, num_options]={list(expected)}, "
                 f"got {list(termination_all.shape)}."
             )
-        return pick_option(termination_all, option), balancing
+        return gather_option(termination_all, option), balancing
 
     def _intra_option_target(
         self,
