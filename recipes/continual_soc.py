@@ -52,36 +52,40 @@ import hydra
 import numpy as np
 import torch
 import tqdm
-from continual_soc_io import (
+from continual_soc_io import continual_results, plot_expert_usage
+from continual_soc_schema import (
+    ConfigError,
+    composition_error_message,
+    is_option_algo,
+    memory_capacity,
+    replay_kind,
+    stream_frames,
+    uses_mer,
+    validate_config,
+)
+from continual_soc_utils import (
     RunLogger,
     buffer_fingerprint,
+    check_resumable,
+    clean_expert_usage,
     collector_checkpoint,
-    continual_results,
-    plot_expert_usage,
-    record_episode_video,
-    summary_table,
-    write_json,
-)
-from continual_soc_schema import composition_error_message
-from continual_soc_updaters import make_target_updater, make_updater
-from continual_soc_utils import (
-    ConfigError,
-    is_option_algo,
+    evaluate,
     learner_device,
     load_replay_buffer_state,
     make_agent,
     make_collector,
     make_env,
     make_replay_buffer,
-    memory_capacity,
+    make_target_updater,
+    make_updater,
     method_label,
     policy_compile_kwargs,
-    replay_kind,
+    record_episode_video,
     sequence_name,
-    stream_frames,
+    summary_table,
     task_names,
-    uses_mer,
-    validate_config,
+    train_scalars,
+    write_json,
 )
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
@@ -96,8 +100,6 @@ from torchrl_options.checkpoint import (
 from torchrl_options.data import drop_non_finite
 from torchrl_options.envs import (
     env_runtime_state,
-    eval_mode,
-    evaluate_modes,
     load_collector_runtime_state,
     load_env_runtime_state,
 )
@@ -106,60 +108,12 @@ from torchrl_options.evaluation import (
     plot_learning_curves,
     plot_performance_matrix,
 )
-from torchrl_options.evaluation.option_stats import option_log_dict
-from torchrl_options.modules import moe_expert_usage
 
 log = logging.getLogger("continual_soc")
 
 
 class TrainingDiverged(RuntimeError):
     """``optim.max_consecutive_skips`` updates in a row had a non-finite loss or gradient."""
-
-
-# Keys that cannot change a result: they may differ between a run and its resumption.
-RESUMABLE_KEYS = ("run_dir", "resume", "logger", "eval.video")
-
-
-def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
-    """``"key: saved -> now"`` for every result-changing key that differs from ``saved``."""
-
-    def flat(tree, prefix=""):
-        if isinstance(tree, dict):
-            for key, value in tree.items():
-                yield from flat(value, f"{prefix}{key}.")
-        else:
-            yield prefix[:-1], tree
-
-    before = dict(flat(saved))
-    now = dict(flat(OmegaConf.to_container(cfg, resolve=True)))
-    out = []
-    for key in sorted(set(before) | set(now)):
-        if any(key == k or key.startswith(k + ".") for k in RESUMABLE_KEYS):
-            continue
-        if before.get(key, "<absent>") != now.get(key, "<absent>"):
-            out.append(f"{key}: {before.get(key, '<absent>')!r} -> {now.get(key, '<absent>')!r}")
-    return out
-
-
-def clean_expert_usage(agent, states, num_options: int) -> dict[str, torch.Tensor]:
-    """The experts each option's gate routes ``states`` to, without gate noise (eval mode):
-    every gate sees the same (at most 2048) states. ``{}`` when the actor has no MoE layer."""
-    sample = states[: min(states.shape[0], 2048)].clone()
-    sample["option"] = torch.arange(sample.shape[0], device=sample.device) % num_options
-    with torch.no_grad(), eval_mode(agent.networks["actor"]):
-        agent.networks["actor"](sample)
-    return moe_expert_usage(agent.networks["actor"])
-
-
-def evaluate(policy, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
-    """Deterministic mean return per task (greedy option, mean action)."""
-    return evaluate_modes(
-        policy,
-        eval_env,
-        tasks,
-        num_episodes=int(cfg.eval.episodes),
-        max_steps=int(cfg.env.max_episode_steps),
-    )
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict:
@@ -188,19 +142,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     checkpoint = None
     if cfg.resume and ckpt_path.exists():
         checkpoint = load_checkpoint(ckpt_path)
-        saved_tasks = list(checkpoint["progress"]["curves"])
-        if saved_tasks != tasks:
-            raise ConfigError(
-                f"resume=true: the checkpoint in {run_dir} was trained on tasks {saved_tasks}, "
-                f"but env.tasks names {tasks}"
-            )
-        differing = config_differences(checkpoint.get("config", {}), cfg)
-        if differing:
-            raise ConfigError(
-                f"resume=true: the config differs from the checkpoint's in {run_dir} in "
-                + "; ".join(differing)
-                + " (only run_dir, resume, logger.* and eval.video may change on resume)"
-            )
+        check_resumable(checkpoint, cfg, tasks, run_dir)  # the same tasks, the same config
         state.update(checkpoint["progress"])
         results_path = run_dir / "results.json"
         if state["frames"] >= total_frames and results_path.exists():
@@ -350,40 +292,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         collector.update_policy_weights_()
         progress.update(frames_in_batch)
 
-        scalars = {
-            "train/reward": data["next", "reward"].mean().item(),
-            "train/non_finite_transitions": float(state.get("non_finite_transitions", 0)),
-            "train/skipped_updates": float(state.get("skipped_updates", 0)),
-            "train/task": float(task_of(frames)),
-        }
-        scalars["train/mode"] = (
-            float(data["mode"].float().mean()) if "mode" in data.keys() else float("nan")
+        scalars = train_scalars(  # train/* and experts/*
+            data, flat, logs, agent, state, task_of(frames), int(cfg.model.num_options), device
         )
-        if logs:
-            for key in logs[0]:
-                scalars[f"train/{key}"] = (
-                    # an entry may be a CPU placeholder (e.g. NaN) among the device's tensors
-                    torch.stack([entry[key].detach().float().to(device) for entry in logs])
-                    .mean()
-                    .item()
-                )
-        if agent.selector is not None:
-            scalars["train/epsilon"] = float(agent.selector.eps)
-            scalars.update(
-                {
-                    f"train/{k}": v
-                    for k, v in option_log_dict(flat, int(cfg.model.num_options)).items()
-                }
-            )
         if agent.selector is not None and flat.shape[0]:
             diagnostics.record_options(task_of(frames), flat["option"])
         if logs and "grad_cosine" in logs[0]:  # MER algos; NaN while the memory is empty
             diagnostics.record_grad_cosine(
                 frames, torch.stack([e["grad_cosine"].float().cpu() for e in logs]).nanmean()
             )
-        for name, usage in moe_expert_usage(agent.networks["actor"]).items():
-            for gate, row in enumerate(usage):
-                scalars[f"experts/{name or 'moe'}/gate{gate}_max_share"] = float(row.max())
         run_logger.log_scalars(scalars, step=frames)
 
         at_task_end = frames % frames_per_task == 0
@@ -458,7 +375,7 @@ def finish(
         frames_per_task=int(cfg.env.frames_per_task),
         episode_steps=int(cfg.env.max_episode_steps),
         frame_skip=int(cfg.env.frame_skip),
-        reference_paths=list(cfg.eval.reference_runs),
+        reference_paths=list(cfg.eval.reference_paths),
     )
     step = state["frames"]
     memory = memory_capacity(cfg)

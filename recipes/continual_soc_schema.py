@@ -1,16 +1,21 @@
-"""The recipe's config schema: every key of ``recipes/config/*.yaml``, its type and accepted values.
+"""The recipe's config: every key of ``recipes/config/*.yaml``, its type and accepted values, and
+the checks of a whole config before training (:func:`validate_config`).
 
 One hydra structured config (a dataclass) per group — ``env``, ``model``, ``loss``, ``optim``,
 ``exploration``, ``mer``, ``continual``, ``compile``, ``collector``, ``eval``, ``logger``,
 ``checkpoint`` — under :class:`RecipeConfig`, which adds the top-level keys. The yaml files keep
 the defaults and say what each key means; the schema holds no default (every key is ``???``),
-only what a value may be: its type annotation, and its range or choices (``check=``).
+only what a value may be: its type annotation, and its range or choices (``check=``). A key that
+feeds one argument of a TorchRL / ``torchrl_options`` API has that argument's name
+(``model.k``, ``mer.num_inner_batches``, ...).
 
-:func:`check_schema` merges a composed config into :class:`RecipeConfig` (types, unknown and
-missing keys) and checks every key's range; ``continual_soc_utils.validate_config`` calls it,
-then checks what relates keys and what reads the world (the device, the dm_control tasks, the
+:func:`validate_config` first calls :func:`check_schema`, which merges a composed config into
+:class:`RecipeConfig` (types, unknown and missing keys) and checks every key's range; then it
+checks what relates keys and what reads the world (the device, the dm_control tasks, the
 reference runs' files). Every failure is a :class:`ConfigError` naming the key and its accepted
-values, which the recipe prints as one ``error:`` line with exit code 2.
+values, which the recipe prints as one ``error:`` line with exit code 2. What the config means
+beyond single keys (``continual.replay=auto``, the memory's capacity) is here too, next to the
+checks that use it: :func:`replay_kind`, :func:`memory_capacity`.
 
 The schema is not in the yaml's ``defaults`` (hydra's own structured-config validation): hydra
 would refuse a wrong type while composing, before ``main`` runs, on several lines with exit
@@ -25,19 +30,26 @@ Examples:
     seed must be an integer in [0, 2147483647], got 'abc'
     >>> unknown_key_message("env.frames_per_tasks")  # doctest: +ELLIPSIS
     'unknown key env.frames_per_tasks (did you mean env.frames_per_task?); env accepts: ...'
+    >>> unknown_key_message("model.top_k")
+    'unknown key model.top_k: it is now model.k'
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
+import logging
 import math
 import re
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+from continual_soc_io import load_reference_curves
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import (
     ConfigAttributeError,
@@ -46,13 +58,28 @@ from omegaconf.errors import (
     ValidationError,
 )
 
+from torchrl_options.envs import parse_mode
+
+logger = logging.getLogger(__name__)
+
 ALGOS = ("sac", "sac_mer", "soc", "soc_moe", "soc_moe_mer")
 GATES = ("topk", "product_key", "softmax")
 SHARING = ("components", "options", "none")
 REPLAY_KINDS = ("auto", "fine_tuning", "perfect_memory", "reservoir")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-# keys that moved: an override of the old name says where to
-RENAMED = {"mer.memory_size": "continual.memory_size"}
+# keys that moved or took their API argument's name: an override of the old name says where to
+RENAMED = {
+    "mer.memory_size": "continual.memory_size",
+    "model.hidden": "model.num_cells",
+    "model.top_k": "model.k",
+    "exploration.annealing_frames": "exploration.annealing_num_steps",
+    "mer.within_batch_beta": "mer.within_batch_meta_lr",
+    "mer.across_batch_gamma": "mer.across_batch_meta_lr",
+    "mer.num_batches": "mer.num_inner_batches",
+    "mer.batches_per_step": "mer.inner_batch_steps",
+    "eval.episodes": "eval.num_episodes",
+    "eval.reference_runs": "eval.reference_paths",
+}
 SEED_MAX = 2**31 - 1  # numpy and dm_control seeds are < 2**32; the recipe adds offsets
 
 
@@ -129,10 +156,10 @@ class EnvConfig:
 
 @dataclass
 class ModelConfig:
-    hidden: int = key(POSITIVE)
+    num_cells: int = key(POSITIVE)
     num_options: int = key(POSITIVE)
     num_experts: int = key(POSITIVE)
-    top_k: int = key(POSITIVE)
+    k: int = key(POSITIVE)
     expert_hidden: int = key(POSITIVE)
     gate: str = key(OneOf(GATES))
     sharing: str = key(OneOf(SHARING))
@@ -163,16 +190,16 @@ class OptimConfig:
 class ExplorationConfig:
     eps_init: float = key(UNIT)
     eps_end: float = key(UNIT)
-    annealing_frames: int = key(POSITIVE)
+    annealing_num_steps: int = key(POSITIVE)
 
 
 @dataclass
 class MerConfig:
     inner_lr: float = key(POSITIVE)
-    within_batch_beta: float = key(RATE)
-    across_batch_gamma: float = key(RATE)
-    num_batches: int = key(POSITIVE)
-    batches_per_step: int = key(POSITIVE)
+    within_batch_meta_lr: float = key(RATE)
+    across_batch_meta_lr: float = key(RATE)
+    num_inner_batches: int = key(POSITIVE)
+    inner_batch_steps: int = key(POSITIVE)
     meta_optimizer: str = key(OneOf(("adam", "none")))
 
 
@@ -206,9 +233,9 @@ class CollectorConfig:
 @dataclass
 class EvalConfig:
     interval_frames: int = key(POSITIVE)
-    episodes: int = key(POSITIVE)
+    num_episodes: int = key(POSITIVE)
     video: bool = key()
-    reference_runs: list[str] = key(accepted="a list of paths to results.json files")
+    reference_paths: list[str] = key(accepted="a list of paths to results.json files")
 
 
 @dataclass
@@ -395,3 +422,208 @@ def composition_error_message(err: Exception) -> str:
     if isinstance(cause, OmegaConfBaseException):
         lines.append(_first_line(cause))
     return "; ".join(lines) or type(err).__name__
+
+
+# --- what the config means beyond single keys (the checks below and the builders use it) -----
+
+
+def is_option_algo(algo: str) -> bool:
+    return algo.startswith("soc")
+
+
+def uses_mer(algo: str) -> bool:
+    return algo.endswith("_mer")
+
+
+def uses_moe(cfg: DictConfig) -> bool:
+    return "moe" in cfg.algo or bool(cfg.modular)
+
+
+def default_replay_kind(algo: str) -> str:
+    """What ``continual.replay=auto`` means: ``reservoir`` for MER algos (their memory),
+    ``fine_tuning`` otherwise (Continual World's fine-tuning baseline)."""
+    return "reservoir" if uses_mer(algo) else "fine_tuning"
+
+
+def replay_kind(cfg: DictConfig) -> str:
+    """``continual.replay`` with ``auto`` resolved (:func:`default_replay_kind`)."""
+    kind = str(cfg.continual.replay)
+    return default_replay_kind(cfg.algo) if kind == "auto" else kind
+
+
+def memory_capacity(cfg: DictConfig) -> int:
+    """Transitions the replay memory can hold: the stream for ``perfect_memory``, else the cap."""
+    kind = replay_kind(cfg)
+    if kind == "reservoir":
+        return int(cfg.continual.memory_size)
+    if kind == "perfect_memory":
+        return stream_frames(cfg)
+    return int(cfg.optim.buffer_size)
+
+
+def stream_frames(cfg: DictConfig) -> int:
+    return int(cfg.env.frames_per_task) * len(task_descriptions(cfg))
+
+
+def task_descriptions(cfg: DictConfig) -> list[Any]:
+    """``env.tasks`` as plain Python (str / dict / list), as :func:`parse_mode` takes them."""
+    tasks = cfg.env.tasks
+    if OmegaConf.is_config(tasks):
+        tasks = OmegaConf.to_container(tasks, resolve=True)
+    if isinstance(tasks, (str, Mapping)) or not isinstance(tasks, (list, tuple)):
+        raise ConfigError(
+            f"env.tasks must be a list of tasks, e.g. [cartpole-balance], got {tasks!r}"
+        )
+    return list(tasks)
+
+
+# --- the checks of a whole config --------------------------------------------------------------
+
+
+def validate_config(cfg: DictConfig) -> DictConfig:
+    """Raise :class:`ConfigError` naming the first bad key and its accepted values, before any
+    training; return ``cfg`` typed by the schema (:class:`RecipeConfig`).
+
+    Each key's type and range: :func:`check_schema`. Here the checks that relate keys, and
+    those that read the world: the device, the dm_control tasks (one domain, no repeat) and
+    every ``eval.reference_paths`` file (read now, not after the whole run).
+    """
+    cfg = check_schema(cfg)
+    if cfg.modular and not is_option_algo(cfg.algo):
+        raise ConfigError(
+            f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
+        )
+    _check_device(cfg.device)
+    names = _check_tasks(cfg)
+    workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch
+    if cfg.env.frames_per_task % (per_batch) or per_batch % workers:
+        raise ConfigError(
+            f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
+            f"{per_batch}, itself a multiple of collector.num_workers={workers}"
+        )
+    if cfg.compile.cudagraphs and (
+        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
+    ):
+        raise ConfigError(
+            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
+            f"got device={cfg.device} algo={cfg.algo}"
+        )
+    model = cfg.model
+    if uses_moe(cfg) and model.gate != "softmax" and model.k > model.num_experts:
+        raise ConfigError(
+            f"model.k must be in [1, model.num_experts={model.num_experts}], got {model.k}"
+        )
+    _check_continual(cfg)
+    if cfg.exploration.eps_end > cfg.exploration.eps_init:
+        raise ConfigError(
+            "exploration: need 0 <= eps_end <= eps_init <= 1, got "
+            f"eps_init={cfg.exploration.eps_init}, eps_end={cfg.exploration.eps_end}"
+        )
+    _check_reference_paths(cfg, names)
+    return cfg
+
+
+def _check_device(value: Any) -> None:
+    try:
+        device = torch.device(str(value))
+    except (RuntimeError, TypeError, ValueError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"device={value!r} is not a torch device: {reason}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={value} but CUDA is not available (torch.cuda.is_available() is False); "
+                "use device=cpu"
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"device={value} but only {torch.cuda.device_count()} CUDA device(s) are visible"
+            )
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device={value} but MPS is not available; use device=cpu")
+
+
+def _check_tasks(cfg: DictConfig) -> list[str]:
+    """``env.tasks``'s mode names: parsed, none repeated, all of one dm_control domain."""
+    tasks = task_descriptions(cfg)
+    if not tasks:
+        raise ConfigError("env.tasks must list at least one task, e.g. [cartpole-balance]")
+    try:
+        modes = [parse_mode(task) for task in tasks]
+    except (ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"env.tasks: {err}") from None
+    names = [mode.name for mode in modes]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        # compared by mode name: two spellings of one mode are one task
+        raise ConfigError(
+            f"env.tasks must not repeat a task (one pass, never revisited), got {names}; "
+            f"repeated: {repeated}"
+        )
+    domains = sorted({mode.domain for mode in modes})
+    if len(domains) > 1:
+        # else the hidden-mode env refuses them at its construction, with a traceback
+        raise ConfigError(
+            f"env.tasks must all be tasks of one dm_control domain (one env, one observation "
+            f"and action space), got the domains {domains} in {names}"
+        )
+    return names
+
+
+def _check_continual(cfg: DictConfig) -> None:
+    continual = cfg.continual
+    memory = continual.memory_size
+    if continual.reset_optimizer and cfg.compile.cudagraphs:
+        raise ConfigError(
+            "continual.reset_optimizer=true clears the optimizer state that compile.cudagraphs=true "
+            "captured; use one or the other"
+        )
+    kind = replay_kind(cfg)
+    if kind == "fine_tuning" and uses_mer(cfg.algo):
+        raise ConfigError(
+            f"continual.replay=fine_tuning empties the replay at each task change, but {cfg.algo} "
+            "replays memories of past tasks: use reservoir (its default) or perfect_memory"
+        )
+    stream = stream_frames(cfg)
+    if kind == "perfect_memory" and not uses_mer(cfg.algo) and cfg.optim.buffer_size < stream:
+        raise ConfigError(
+            f"continual.replay=perfect_memory keeps the whole stream ({stream} frames), but "
+            f"optim.buffer_size={cfg.optim.buffer_size} is smaller; raise it to >= {stream}"
+        )
+    batch = cfg.optim.batch_size
+    capacity_key = {"reservoir": "continual.memory_size", "fine_tuning": "optim.buffer_size"}
+    if kind in capacity_key and memory_capacity(cfg) < batch:
+        raise ConfigError(
+            f"{capacity_key[kind]}={memory_capacity(cfg)} must be >= optim.batch_size={batch}: "
+            f"the {kind} replay of {cfg.algo} samples batches of optim.batch_size from it"
+        )
+    if kind == "reservoir" and memory >= stream:
+        logger.warning(
+            "continual.memory_size=%d holds the whole stream (%d frames): the reservoir is a "
+            "perfect memory",
+            memory,
+            stream,
+        )
+
+
+def _check_reference_paths(cfg: DictConfig, names: list[str]) -> None:
+    """Reads every ``eval.reference_paths`` file as the results will (``load_reference_curves``)."""
+    for index, path in enumerate(cfg.eval.reference_paths):
+        label = f"eval.reference_paths[{index}]={path!r}"
+        try:
+            ((task, (frames, _)),) = load_reference_curves([str(path)], []).items()
+        except OSError as err:
+            reason = err.strerror or type(err).__name__
+        except json.JSONDecodeError as err:
+            reason = f"not JSON ({err.msg}, line {err.lineno})"
+        except KeyError as err:
+            reason = f"no key {err} (a results.json holds tasks, curves and config)"
+        except (IndexError, TypeError, ValueError, AttributeError) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        else:
+            if frames.size:
+                if task not in names:
+                    logger.warning("%s is a run of %s, not one of env.tasks %s", label, task, names)
+                continue
+            reason = f"its curve of {task} holds no evaluation during that task"
+        raise ConfigError(f"{label} must be a readable results.json of a single-task run: {reason}")

@@ -1,7 +1,9 @@
-"""Builders for ``recipes/continual_soc.py``: config checks, envs, agents, buffers, updaters.
+"""Builders and helpers of ``recipes/continual_soc.py``: env, agent, replay buffer, collector,
+updaters, evaluation, logger, checkpoint and results files.
 
 Split as in TorchRL's sota-implementations (``sac.py`` + ``utils.py``): the loop lives in the
-recipe, the construction of each part here. Reusable parts come from the package.
+recipe, the construction of each part here, the config's schema and checks in
+``continual_soc_schema.py``. Reusable parts come from the package.
 """
 
 from __future__ import annotations
@@ -9,89 +11,65 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import hashlib
 import json
 import logging
+import math
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from continual_soc_io import load_reference_curves
-from continual_soc_schema import (  # noqa: F401  (the constants: re-exported)
-    ALGOS,
-    COMPILE_MODES,
-    GATES,
-    REPLAY_KINDS,
-    SHARING,
+from continual_soc_schema import (
     ConfigError,
-    check_schema,
+    default_replay_kind,
+    is_option_algo,
+    memory_capacity,
+    replay_kind,
+    task_descriptions,
+    uses_mer,
 )
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor
-from torchrl.objectives import LossModule, SACLoss
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate
+from torchrl.record.loggers import CSVLogger, WandbLogger
 
 from torchrl_options.data import ReservoirWriter
 from torchrl_options.envs import (
     ContinualSchedule,
     Mode,
+    collector_runtime_state,
+    eval_mode,
+    evaluate_modes,
     make_hidden_mode_env,
-    parse_mode,
     parse_modes,
 )
+from torchrl_options.envs.access import unwrap_env
+from torchrl_options.evaluation.option_stats import option_log_dict
 from torchrl_options.modules import (
     make_intra_option_critic,
     make_modular_option_heads,
     make_option_agent,
     make_option_policy,
+    moe_expert_usage,
 )
 from torchrl_options.modules.option_actor import squashed_gaussian_actor
 from torchrl_options.modules.option_selector import OptionSelector
 from torchrl_options.modules.option_state import make_option_primer
-from torchrl_options.objectives import SoftOptionCriticLoss
+from torchrl_options.objectives import MetaExperienceReplay, SoftOptionCriticLoss, UpdateStep
 from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
 
 
-def is_option_algo(algo: str) -> bool:
-    return algo.startswith("soc")
-
-
-def uses_mer(algo: str) -> bool:
-    return algo.endswith("_mer")
-
-
-def uses_moe(cfg: DictConfig) -> bool:
-    return "moe" in cfg.algo or bool(cfg.modular)
-
-
-def default_replay_kind(algo: str) -> str:
-    """What ``continual.replay=auto`` means: ``reservoir`` for MER algos (their memory),
-    ``fine_tuning`` otherwise (Continual World's fine-tuning baseline)."""
-    return "reservoir" if uses_mer(algo) else "fine_tuning"
-
-
-def replay_kind(cfg: DictConfig) -> str:
-    """``continual.replay`` with ``auto`` resolved (:func:`default_replay_kind`)."""
-    kind = str(cfg.continual.replay)
-    return default_replay_kind(cfg.algo) if kind == "auto" else kind
-
-
-def memory_capacity(cfg: DictConfig) -> int:
-    """Transitions the replay memory can hold: the stream for ``perfect_memory``, else the cap."""
-    kind = replay_kind(cfg)
-    if kind == "reservoir":
-        return int(cfg.continual.memory_size)
-    if kind == "perfect_memory":
-        return stream_frames(cfg)
-    return int(cfg.optim.buffer_size)
-
-
-def stream_frames(cfg: DictConfig) -> int:
-    return int(cfg.env.frames_per_task) * len(task_descriptions(cfg))
+# --- names: of the run's method, sequence and tasks -------------------------------------------
 
 
 def method_label(cfg: DictConfig) -> str:
@@ -127,18 +105,6 @@ def sequence_name(cfg: DictConfig) -> str:
     return "custom:" + ",".join(names)
 
 
-def task_descriptions(cfg: DictConfig) -> list[Any]:
-    """``env.tasks`` as plain Python (str / dict / list), as :func:`parse_mode` takes them."""
-    tasks = cfg.env.tasks
-    if OmegaConf.is_config(tasks):
-        tasks = OmegaConf.to_container(tasks, resolve=True)
-    if isinstance(tasks, (str, Mapping)) or not isinstance(tasks, (list, tuple)):
-        raise ConfigError(
-            f"env.tasks must be a list of tasks, e.g. [cartpole-balance], got {tasks!r}"
-        )
-    return list(tasks)
-
-
 def resolve_tasks(cfg: DictConfig) -> list[Mode]:
     """The modes of ``env.tasks`` (names, physics and reward changes), in schedule order."""
     return parse_modes(task_descriptions(cfg))
@@ -156,153 +122,7 @@ def learner_device(cfg: DictConfig) -> torch.device:
     return torch.device(str(cfg.device))
 
 
-def _check_device(value: Any) -> None:
-    try:
-        device = torch.device(str(value))
-    except (RuntimeError, TypeError, ValueError) as err:
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise ConfigError(f"device={value!r} is not a torch device: {reason}") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError(
-                f"device={value} but CUDA is not available (torch.cuda.is_available() is False); "
-                "use device=cpu"
-            )
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ConfigError(
-                f"device={value} but only {torch.cuda.device_count()} CUDA device(s) are visible"
-            )
-    elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f"device={value} but MPS is not available; use device=cpu")
-
-
-def validate_config(cfg: DictConfig) -> DictConfig:
-    """Raise :class:`ConfigError` naming the first bad key and its accepted values, before any
-    training; return ``cfg`` typed by the schema (``continual_soc_schema.RecipeConfig``).
-
-    Each key's type and range: :func:`~continual_soc_schema.check_schema`. Here the checks that
-    relate keys, and those that read the world: the device, the dm_control tasks (one domain,
-    no repeat) and every ``eval.reference_runs`` file (read now, not after the whole run).
-    """
-    cfg = check_schema(cfg)
-    if cfg.modular and not is_option_algo(cfg.algo):
-        raise ConfigError(
-            f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
-        )
-    _check_device(cfg.device)
-    names = _check_tasks(cfg)
-    workers, per_batch = cfg.collector.num_workers, cfg.collector.frames_per_batch
-    if cfg.env.frames_per_task % (per_batch) or per_batch % workers:
-        raise ConfigError(
-            f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
-            f"{per_batch}, itself a multiple of collector.num_workers={workers}"
-        )
-    if cfg.compile.cudagraphs and (
-        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
-    ):
-        raise ConfigError(
-            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
-            f"got device={cfg.device} algo={cfg.algo}"
-        )
-    model = cfg.model
-    if uses_moe(cfg) and model.gate != "softmax" and model.top_k > model.num_experts:
-        raise ConfigError(
-            f"model.top_k must be in [1, model.num_experts={model.num_experts}], got {model.top_k}"
-        )
-    _validate_continual(cfg)
-    if cfg.exploration.eps_end > cfg.exploration.eps_init:
-        raise ConfigError(
-            "exploration: need 0 <= eps_end <= eps_init <= 1, got "
-            f"eps_init={cfg.exploration.eps_init}, eps_end={cfg.exploration.eps_end}"
-        )
-    _check_reference_runs(cfg, names)
-    return cfg
-
-
-def _check_tasks(cfg: DictConfig) -> list[str]:
-    """``env.tasks``'s mode names: parsed, none repeated, all of one dm_control domain."""
-    tasks = task_descriptions(cfg)
-    if not tasks:
-        raise ConfigError("env.tasks must list at least one task, e.g. [cartpole-balance]")
-    try:
-        modes = [parse_mode(task) for task in tasks]
-    except (ValueError, KeyError, TypeError) as err:
-        raise ConfigError(f"env.tasks: {err}") from None
-    names = [mode.name for mode in modes]
-    repeated = sorted({name for name in names if names.count(name) > 1})
-    if repeated:
-        # compared by mode name: two spellings of one mode are one task
-        raise ConfigError(
-            f"env.tasks must not repeat a task (one pass, never revisited), got {names}; "
-            f"repeated: {repeated}"
-        )
-    domains = sorted({mode.domain for mode in modes})
-    if len(domains) > 1:
-        # else the hidden-mode env refuses them at its construction, with a traceback
-        raise ConfigError(
-            f"env.tasks must all be tasks of one dm_control domain (one env, one observation "
-            f"and action space), got the domains {domains} in {names}"
-        )
-    return names
-
-
-def _check_reference_runs(cfg: DictConfig, names: list[str]) -> None:
-    """Reads every ``eval.reference_runs`` file as the results will (``load_reference_curves``)."""
-    for index, path in enumerate(cfg.eval.reference_runs):
-        key = f"eval.reference_runs[{index}]={path!r}"
-        try:
-            ((task, (frames, _)),) = load_reference_curves([str(path)], []).items()
-        except OSError as err:
-            reason = err.strerror or type(err).__name__
-        except json.JSONDecodeError as err:
-            reason = f"not JSON ({err.msg}, line {err.lineno})"
-        except KeyError as err:
-            reason = f"no key {err} (a results.json holds tasks, curves and config)"
-        except (IndexError, TypeError, ValueError, AttributeError) as err:
-            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        else:
-            if frames.size:
-                if task not in names:
-                    logger.warning("%s is a run of %s, not one of env.tasks %s", key, task, names)
-                continue
-            reason = f"its curve of {task} holds no evaluation during that task"
-        raise ConfigError(f"{key} must be a readable results.json of a single-task run: {reason}")
-
-
-def _validate_continual(cfg: DictConfig) -> None:
-    continual = cfg.continual
-    memory = continual.memory_size
-    if continual.reset_optimizer and cfg.compile.cudagraphs:
-        raise ConfigError(
-            "continual.reset_optimizer=true clears the optimizer state that compile.cudagraphs=true "
-            "captured; use one or the other"
-        )
-    kind = replay_kind(cfg)
-    if kind == "fine_tuning" and uses_mer(cfg.algo):
-        raise ConfigError(
-            f"continual.replay=fine_tuning empties the replay at each task change, but {cfg.algo} "
-            "replays memories of past tasks: use reservoir (its default) or perfect_memory"
-        )
-    stream = stream_frames(cfg)
-    if kind == "perfect_memory" and not uses_mer(cfg.algo) and cfg.optim.buffer_size < stream:
-        raise ConfigError(
-            f"continual.replay=perfect_memory keeps the whole stream ({stream} frames), but "
-            f"optim.buffer_size={cfg.optim.buffer_size} is smaller; raise it to >= {stream}"
-        )
-    batch = cfg.optim.batch_size
-    capacity_key = {"reservoir": "continual.memory_size", "fine_tuning": "optim.buffer_size"}
-    if kind in capacity_key and memory_capacity(cfg) < batch:
-        raise ConfigError(
-            f"{capacity_key[kind]}={memory_capacity(cfg)} must be >= optim.batch_size={batch}: "
-            f"the {kind} replay of {cfg.algo} samples batches of optim.batch_size from it"
-        )
-    if kind == "reservoir" and memory >= stream:
-        logger.warning(
-            "continual.memory_size=%d holds the whole stream (%d frames): the reservoir is a "
-            "perfect memory",
-            memory,
-            stream,
-        )
+# --- env --------------------------------------------------------------------------------------
 
 
 def make_env(
@@ -341,6 +161,9 @@ def make_env(
     return env
 
 
+# --- agent: networks and loss -----------------------------------------------------------------
+
+
 @dataclasses.dataclass
 class Agent:
     """What the loop needs from an agent, whatever the algo."""
@@ -351,13 +174,13 @@ class Agent:
     networks: dict[str, nn.Module]  # for expert-usage logging
 
 
-def _sac_actor(obs_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
+def _sac_actor(obs_dim: int, action_spec, num_cells: int) -> ProbabilisticActor:
     action_dim = action_spec.shape[-1]
     net = nn.Sequential(
         MLP(
             in_features=obs_dim,
             out_features=2 * action_dim,
-            num_cells=[hidden, hidden],
+            num_cells=[num_cells, num_cells],
             activation_class=nn.ReLU,
         ),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
@@ -366,11 +189,11 @@ def _sac_actor(obs_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
     return squashed_gaussian_actor(module, action_spec)
 
 
-def _sac_qvalue(obs_dim: int, action_dim: int, hidden: int) -> TensorDictModule:
+def _sac_qvalue(obs_dim: int, action_dim: int, num_cells: int) -> TensorDictModule:
     net = MLP(
         in_features=obs_dim + action_dim,
         out_features=1,
-        num_cells=[hidden, hidden],
+        num_cells=[num_cells, num_cells],
         activation_class=nn.ReLU,
     )
     return TensorDictModule(net, in_keys=["observation", "action"], out_keys=["state_action_value"])
@@ -398,10 +221,10 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
     obs_spec = env.observation_spec["observation"]
     obs_dim = obs_spec.shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
-    hidden = int(cfg.model.hidden)
+    num_cells = int(cfg.model.num_cells)
     if not is_option_algo(cfg.algo):
-        actor = _sac_actor(obs_dim, action_spec, hidden)
-        qvalue = _sac_qvalue(obs_dim, action_spec.shape[-1], hidden)
+        actor = _sac_actor(obs_dim, action_spec, num_cells)
+        qvalue = _sac_qvalue(obs_dim, action_spec.shape[-1], num_cells)
         loss = SACLoss(
             actor,
             qvalue,
@@ -419,11 +242,11 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
     selector_kwargs = {
         "eps_init": float(exploration.eps_init),
         "eps_end": float(exploration.eps_end),
-        "annealing_num_steps": int(exploration.annealing_frames),
+        "annealing_num_steps": int(exploration.annealing_num_steps),
     }
     moe = {
         "num_experts": int(cfg.model.num_experts),
-        "k": None if cfg.model.gate == "softmax" else int(cfg.model.top_k),
+        "k": None if cfg.model.gate == "softmax" else int(cfg.model.k),
         "moe_kwargs": {"gate": str(cfg.model.gate)},
     }
     if cfg.modular:
@@ -432,12 +255,12 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
             action_spec,
             num_options,
             sharing=cfg.model.sharing,
-            num_cells=hidden,
+            num_cells=num_cells,
             expert_hidden=int(cfg.model.expert_hidden),
             **moe,
         )
         actor, termination, option_value = heads.actor, heads.termination, heads.option_value_critic
-        intra = make_intra_option_critic(obs_spec, action_spec, num_options, num_cells=hidden)
+        intra = make_intra_option_critic(obs_spec, action_spec, num_options, num_cells=num_cells)
         selector = OptionSelector(num_options, **selector_kwargs)
         policy = make_option_policy(actor, termination, option_value, selector, env=env)
     else:
@@ -446,7 +269,7 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
             action_spec,
             num_options,
             actor_backbone="moe" if "moe" in cfg.algo else "per_option",
-            num_cells=hidden,
+            num_cells=num_cells,
             env=env,
             **moe,
             **selector_kwargs,
@@ -469,6 +292,9 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
     loss.make_value_estimator(gamma=float(cfg.loss.gamma))
     networks = {"actor": actor, "termination": termination, "option_value": option_value}
     return Agent(policy=policy, loss=loss, selector=selector, networks=networks)
+
+
+# --- replay buffer ----------------------------------------------------------------------------
 
 
 def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
@@ -495,6 +321,47 @@ def make_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
         sampler=RandomSampler(),
         batch_size=int(cfg.optim.batch_size),
     )
+
+
+def load_replay_buffer_state(buffer: TensorDictReplayBuffer, state: dict[str, Any]) -> None:
+    """``buffer.load_state_dict(state)`` with the stored transitions on the storage's device.
+
+    Checkpoints are loaded onto the CPU (``load_checkpoint``); an empty ``LazyTensorStorage``
+    would keep the loaded tensors where they are, whatever its ``device``.
+    """
+    device = getattr(buffer.storage, "device", None)
+    storage_state = state.get("_storage")
+    if device is None or device == "auto" or not isinstance(storage_state, Mapping):
+        buffer.load_state_dict(state)
+        return
+
+    def to_device(value: Any) -> Any:
+        if isinstance(value, torch.Tensor):
+            return value.to(device)
+        if isinstance(value, dict):
+            # copy.copy keeps a state dict's attributes (a TensorDict's batch size: _metadata)
+            value = copy.copy(value)
+            for key, item in value.items():
+                value[key] = to_device(item)
+        return value
+
+    moved = to_device(storage_state["_storage"])
+    buffer.load_state_dict({**state, "_storage": {**storage_state, "_storage": moved}})
+
+
+def buffer_fingerprint(buffer) -> str:
+    """SHA-256 of a replay buffer's stored tensors and its length (to compare buffers)."""
+    digest = hashlib.sha256()
+    digest.update(str(len(buffer)).encode())
+    if len(buffer):
+        data = buffer[:]
+        for key in sorted(data.keys(True, True), key=str):
+            digest.update(str(key).encode())
+            digest.update(data.get(key).contiguous().cpu().numpy().tobytes())
+    return digest.hexdigest()
+
+
+# --- collector --------------------------------------------------------------------------------
 
 
 def policy_compile_kwargs(cfg: DictConfig) -> dict | None:
@@ -528,8 +395,6 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     ]
     common = {"frames_per_batch": frames_per_batch, "total_frames": remaining}
     if cfg.collector.backend == "ray":
-        import os
-
         from torchrl.collectors.distributed import RayCollector
 
         # sync=True: each batch holds frames_per_batch / num_workers frames from every worker (as
@@ -583,27 +448,369 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     return MultiSyncCollector(factories, policy, compile_policy=compiled, **common, **devices)
 
 
-def load_replay_buffer_state(buffer: TensorDictReplayBuffer, state: dict[str, Any]) -> None:
-    """``buffer.load_state_dict(state)`` with the stored transitions on the storage's device.
+def collector_checkpoint(collector: Any) -> dict[str, Any]:
+    """``{"collector": runtime state}`` for a single-process collector; ``{}`` for the others
+    (multi-process, Ray and distributed collectors keep their envs in their workers)."""
+    try:
+        return {"collector": collector_runtime_state(collector)}
+    except NotImplementedError:
+        return {}
 
-    Checkpoints are loaded onto the CPU (``load_checkpoint``); an empty ``LazyTensorStorage``
-    would keep the loaded tensors where they are, whatever its ``device``.
+
+# --- updaters: plain Adam steps or Meta-Experience Replay -------------------------------------
+
+# Both expose update(batch) -> dict of scalars, reset_optimizer and state_dict / load_state_dict,
+# so the loop and its checkpoints treat them alike; each moves the target networks (SoftUpdate)
+# after its update, inside the compiled step for the plain updater.
+
+
+class PlainUpdater:
+    """One Adam step on the summed ``loss_*`` entries and the polyak update (the non-MER algos),
+    one compiled function with ``compile.compile=true`` (:class:`UpdateStep`)."""
+
+    def __init__(self, loss: LossModule, target_updater: SoftUpdate, cfg: DictConfig) -> None:
+        self.params = [p for p in loss.parameters() if p.requires_grad]
+        compile_cfg = cfg.compile
+        # capturable: the step count lives on the device, as CUDA graphs need
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=float(cfg.optim.lr), capturable=bool(compile_cfg.cudagraphs)
+        )
+        self.step = UpdateStep(
+            loss,
+            self.optimizer,
+            target_updater,
+            max_grad_norm=float(cfg.optim.max_grad_norm),
+            compile=bool(compile_cfg.compile),
+            compile_mode=compile_cfg.compile_mode,
+            cudagraphs=bool(compile_cfg.cudagraphs),
+        )
+
+    def update(self, batch) -> dict[str, torch.Tensor]:
+        return dict(self.step(batch).items())
+
+    def reset_optimizer(self) -> None:
+        """Forget the optimizer state (Adam's moments and step counts), keep the parameters."""
+        self.optimizer.state.clear()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+class MERUpdater:
+    """Meta-Experience Replay updates: the current batch plus reservoir memories."""
+
+    def __init__(
+        self,
+        loss: LossModule,
+        buffer: TensorDictReplayBuffer,
+        target_updater: SoftUpdate,
+        cfg: DictConfig,
+    ) -> None:
+        mer_cfg = cfg.mer
+        self.target_updater = target_updater
+        # Adam on the Reptile displacement, given at construction: MER checks that it holds
+        # every parameter MER moves (the loss's trainable ones, the targets being buffers)
+        self.optimizer = None
+        if mer_cfg.meta_optimizer == "adam":
+            params = [p for p in loss.parameters() if p.requires_grad]
+            self.optimizer = torch.optim.Adam(params, lr=float(cfg.optim.lr))
+        self.mer = MetaExperienceReplay(
+            loss,
+            buffer,
+            inner_lr=float(mer_cfg.inner_lr),
+            within_batch_meta_lr=float(mer_cfg.within_batch_meta_lr),
+            across_batch_meta_lr=float(mer_cfg.across_batch_meta_lr),
+            num_inner_batches=int(mer_cfg.num_inner_batches),
+            inner_batch_steps=int(mer_cfg.inner_batch_steps),
+            memory_batch_size=int(cfg.optim.batch_size),
+            max_grad_norm=float(cfg.optim.max_grad_norm),
+            extend_buffer=False,  # the loop writes each collected batch once, after its updates
+            generator=torch.Generator().manual_seed(int(cfg.seed)),
+            compile=bool(cfg.compile.compile),
+            compile_mode=cfg.compile.compile_mode,
+            meta_optimizer=self.optimizer,
+        )
+
+    def update(self, batch) -> dict[str, torch.Tensor]:
+        out = self.mer.update(batch)
+        self.target_updater.step()
+        return {key: value.detach() for key, value in out.items() if value.numel() == 1}
+
+    def reset_optimizer(self) -> None:
+        """Forget the meta-optimizer's state (the inner steps are plain SGD: they have none)."""
+        if self.optimizer is not None:
+            self.optimizer.state.clear()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "optimizer": self.optimizer.state_dict() if self.optimizer is not None else {},
+            "generator": self.mer.generator.get_state(),  # where the current batch goes
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+        self.mer.generator.set_state(state["generator"])
+
+
+def make_updater(
+    cfg: DictConfig, loss: LossModule, buffer: TensorDictReplayBuffer, target_updater: SoftUpdate
+):
+    """MER or plain updates; either moves the targets after each update."""
+    if uses_mer(cfg.algo):
+        return MERUpdater(loss, buffer, target_updater, cfg)
+    return PlainUpdater(loss, target_updater, cfg)
+
+
+def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate:
+    return SoftUpdate(loss, tau=float(cfg.loss.tau))
+
+
+# --- evaluation -------------------------------------------------------------------------------
+
+
+def evaluate(policy, eval_env, cfg, tasks: list[str]) -> dict[str, float]:
+    """Deterministic mean return per task (greedy option, mean action)."""
+    return evaluate_modes(
+        policy,
+        eval_env,
+        tasks,
+        num_episodes=int(cfg.eval.num_episodes),
+        max_steps=int(cfg.env.max_episode_steps),
+    )
+
+
+def clean_expert_usage(agent, states, num_options: int) -> dict[str, torch.Tensor]:
+    """The experts each option's gate routes ``states`` to, without gate noise (eval mode):
+    every gate sees the same (at most 2048) states. ``{}`` when the actor has no MoE layer."""
+    sample = states[: min(states.shape[0], 2048)].clone()
+    sample["option"] = torch.arange(sample.shape[0], device=sample.device) % num_options
+    with torch.no_grad(), eval_mode(agent.networks["actor"]):
+        agent.networks["actor"](sample)
+    return moe_expert_usage(agent.networks["actor"])
+
+
+def record_episode_video(
+    policy, eval_env, task: str, max_steps: int, size: int = 96
+) -> torch.Tensor:
+    """One deterministic episode on ``task``, rendered offscreen: ``[1, T, 3, H, W]`` uint8.
+
+    Rendering uses MuJoCo's offscreen context (``MUJOCO_GL=egl`` on a headless machine).
     """
-    device = getattr(buffer.storage, "device", None)
-    storage_state = state.get("_storage")
-    if device is None or device == "auto" or not isinstance(storage_state, Mapping):
-        buffer.load_state_dict(state)
-        return
+    base = unwrap_env(eval_env)
+    frames: list[torch.Tensor] = []
 
-    def to_device(value: Any) -> Any:
-        if isinstance(value, torch.Tensor):
-            return value.to(device)
-        if isinstance(value, dict):
-            # copy.copy keeps a state dict's attributes (a TensorDict's batch size: _metadata)
-            value = copy.copy(value)
-            for key, item in value.items():
-                value[key] = to_device(item)
-        return value
+    def capture(env, td) -> None:
+        pixels = base._env.physics.render(height=size, width=size, camera_id=0)
+        frames.append(torch.from_numpy(pixels.copy()))
 
-    moved = to_device(storage_state["_storage"])
-    buffer.load_state_dict({**state, "_storage": {**storage_state, "_storage": moved}})
+    eval_env.fix_mode(task)
+    try:
+        # the clean policy, as evaluate_modes: no gate noise, greedy option, mean action
+        with (
+            eval_mode(policy),
+            set_exploration_type(ExplorationType.DETERMINISTIC),
+            torch.no_grad(),
+        ):
+            eval_env.rollout(max_steps, policy, callback=capture, break_when_any_done=True)
+    finally:
+        eval_env.fix_mode(None)
+    return torch.stack(frames).permute(0, 3, 1, 2).unsqueeze(0)
+
+
+# --- logger -----------------------------------------------------------------------------------
+
+
+def train_scalars(
+    data: TensorDictBase,
+    flat: TensorDictBase,
+    logs: list[dict[str, torch.Tensor]],
+    agent: Agent,
+    state: dict[str, Any],
+    task: int,
+    num_options: int,
+    device: torch.device,
+) -> dict[str, float]:
+    """The ``train/*`` scalars of a collected batch (``data``; ``flat``: its finite transitions)
+    and of its updates (``logs``, averaged), and each MoE gate's largest expert share."""
+    scalars = {
+        "train/reward": data["next", "reward"].mean().item(),
+        "train/non_finite_transitions": float(state.get("non_finite_transitions", 0)),
+        "train/skipped_updates": float(state.get("skipped_updates", 0)),
+        "train/task": float(task),
+    }
+    scalars["train/mode"] = (
+        float(data["mode"].float().mean()) if "mode" in data.keys() else float("nan")
+    )
+    if logs:
+        for key in logs[0]:
+            scalars[f"train/{key}"] = (
+                # an entry may be a CPU placeholder (e.g. NaN) among the device's tensors
+                torch.stack([entry[key].detach().float().to(device) for entry in logs])
+                .mean()
+                .item()
+            )
+    if agent.selector is not None:
+        scalars["train/epsilon"] = float(agent.selector.eps)
+        scalars.update({f"train/{k}": v for k, v in option_log_dict(flat, num_options).items()})
+    for name, usage in moe_expert_usage(agent.networks["actor"]).items():
+        for gate, row in enumerate(usage):
+            scalars[f"experts/{name or 'moe'}/gate{gate}_max_share"] = float(row.max())
+    return scalars
+
+
+def is_wandb_offline(cfg: DictConfig) -> bool:
+    """Offline unless asked for online, or ``auto`` with an API key in the environment."""
+    if cfg.logger.mode == "online":
+        return False
+    if cfg.logger.mode == "offline":
+        return True
+    return not os.environ.get("WANDB_API_KEY") or os.environ.get("WANDB_MODE") in (
+        "offline",
+        "dryrun",
+        "disabled",
+    )
+
+
+class RunLogger:
+    """TorchRL's ``WandbLogger`` and ``CSVLogger`` side by side (either may be off).
+
+    Scalars go to both; images go to W&B (the PNG files stay in the run directory).
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, wandb_id: str | None = None) -> None:
+        self.loggers = []
+        self.wandb: WandbLogger | None = None
+        if cfg.logger.backend == "none":
+            return
+        self.loggers.append(CSVLogger(exp_name=cfg.logger.exp_name, log_dir=str(run_dir / "csv")))
+        if cfg.logger.backend == "wandb":
+            offline = is_wandb_offline(cfg)
+            if offline:
+                os.environ.setdefault("WANDB_MODE", "offline")
+            self.wandb = WandbLogger(
+                exp_name=cfg.logger.exp_name,
+                offline=offline,
+                save_dir=str(run_dir),
+                project=cfg.logger.project,
+                id=wandb_id,
+                config=OmegaConf.to_container(cfg, resolve=True),
+                log_env_packages=False,
+            )
+            self.loggers.append(self.wandb)
+
+    @property
+    def wandb_id(self) -> str | None:
+        return None if self.wandb is None else self.wandb.experiment.id
+
+    def log_scalars(self, values: dict[str, float], step: int) -> None:
+        # non-finite values are logged as such (NaN / inf), never dropped
+        clean = {k: float(v) for k, v in values.items() if v is not None}
+        for lg in self.loggers:
+            lg.log_metrics(clean, step=step)  # one W&B row per step, not one per scalar
+
+    def log_image(self, name: str, path: Path, step: int) -> None:
+        if self.wandb is not None:
+            import wandb
+
+            self.wandb.experiment.log({name: wandb.Image(str(path)), "images/step": step})
+
+    def log_video(self, name: str, video: torch.Tensor, step: int) -> None:
+        for lg in self.loggers:
+            try:
+                lg.log_video(name, video, step=step)
+            except Exception as err:  # video encoding needs optional packages (moviepy)
+                logger.warning("could not log video %s to %s: %s", name, type(lg).__name__, err)
+
+    def finish(self) -> None:
+        if self.wandb is not None:
+            self.wandb.experiment.finish()
+
+
+# --- checkpoint and results files -------------------------------------------------------------
+
+
+# Keys that cannot change a result: they may differ between a run and its resumption.
+RESUMABLE_KEYS = ("run_dir", "resume", "logger", "eval.video")
+
+
+def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
+    """``"key: saved -> now"`` for every result-changing key that differs from ``saved``."""
+
+    def flat(tree, prefix=""):
+        if isinstance(tree, dict):
+            for key, value in tree.items():
+                yield from flat(value, f"{prefix}{key}.")
+        else:
+            yield prefix[:-1], tree
+
+    before = dict(flat(saved))
+    now = dict(flat(OmegaConf.to_container(cfg, resolve=True)))
+    out = []
+    for key in sorted(set(before) | set(now)):
+        if any(key == k or key.startswith(k + ".") for k in RESUMABLE_KEYS):
+            continue
+        if before.get(key, "<absent>") != now.get(key, "<absent>"):
+            out.append(f"{key}: {before.get(key, '<absent>')!r} -> {now.get(key, '<absent>')!r}")
+    return out
+
+
+def check_resumable(checkpoint: dict, cfg: DictConfig, tasks: list[str], run_dir: Path) -> None:
+    """Raise :class:`ConfigError` unless ``checkpoint`` is of this run: the same tasks and no
+    result-changing key changed (:data:`RESUMABLE_KEYS` may)."""
+    saved_tasks = list(checkpoint["progress"]["curves"])
+    if saved_tasks != tasks:
+        raise ConfigError(
+            f"resume=true: the checkpoint in {run_dir} was trained on tasks {saved_tasks}, "
+            f"but env.tasks names {tasks}"
+        )
+    differing = config_differences(checkpoint.get("config", {}), cfg)
+    if differing:
+        raise ConfigError(
+            f"resume=true: the config differs from the checkpoint's in {run_dir} in "
+            + "; ".join(differing)
+            + " (only run_dir, resume, logger.* and eval.video may change on resume)"
+        )
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return [_jsonable(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (np.floating, np.integer)):
+        return _jsonable(value.item())
+    return value
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write JSON atomically (a results file is never half-written)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(payload), indent=2, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def summary_table(tasks: list[str], R: np.ndarray, metrics: dict[str, Any]) -> str:
+    """A plain-text table: returns R[i, j] (row: after training on task i), then the metrics
+    (computed on R normalised by the return range)."""
+    width = max(12, max(len(t) for t in tasks) + 2)
+    lines = ["after \\ eval".ljust(width) + "".join(t.rjust(width) for t in tasks)]
+    for i, row in enumerate(R):
+        cells = "".join((f"{v:.0f}" if np.isfinite(v) else "-").rjust(width) for v in row)
+        lines.append(tasks[i].ljust(width) + cells)
+    lines.append("")
+    for name, value in metrics.items():
+        text = (
+            "n/a"
+            if value is None or (isinstance(value, float) and not math.isfinite(value))
+            else f"{value:.3f}"
+        )
+        lines.append(f"{name:<28}{text}")
+    return "\n".join(lines)

@@ -26,11 +26,11 @@ env:
   observable_mode: false # oracle baseline: append the mode one-hot to the observation
 
 model:
-  hidden: 128            # width of the dense layers of actors and critics (and of MoE experts)
+  num_cells: 128         # width of the dense layers of actors and critics (and of MoE experts)
   num_options: 2
   num_experts: 16        # MoE experts shared across options (soc_moe*)
-  top_k: 2
-  expert_hidden: 64      # modular variant: width inside each expert (plain soc_moe: model.hidden)
+  k: 2                   # experts each gate routes to (topk, product_key)
+  expert_hidden: 64      # modular variant: width inside each expert (plain soc_moe: model.num_cells)
   gate: topk             # topk | product_key (thousands of experts) | softmax
   sharing: components    # modular only: components | options | none
 
@@ -54,14 +54,14 @@ optim:
 exploration:             # epsilon of the epsilon-greedy policy over options
   eps_init: 0.5
   eps_end: 0.05
-  annealing_frames: 8000
+  annealing_num_steps: 8000 # frames: the selector steps once per collected frame
 
 mer:                     # Meta-Experience Replay (sac_mer, soc_moe_mer)
   inner_lr: 1.0e-3       # alpha: plain SGD inner steps
-  within_batch_beta: 1.0 # beta: within-batch Reptile rate
-  across_batch_gamma: 0.3 # gamma: across-batch Reptile rate
-  num_batches: 1         # s
-  batches_per_step: 2    # k: the current batch + k-1 memory batches
+  within_batch_meta_lr: 1.0 # beta: within-batch Reptile rate
+  across_batch_meta_lr: 0.3 # gamma: across-batch Reptile rate
+  num_inner_batches: 1   # s
+  inner_batch_steps: 2   # k: the current batch + k-1 memory batches
   meta_optimizer: adam   # adam | none: Adam on the Reptile displacement (see the MER docs)
 
 continual:               # what happens at a task change (README "Continual protocol")
@@ -85,9 +85,9 @@ collector:
 
 eval:
   interval_frames: 2000  # evaluate every task seen so far and the next one
-  episodes: 2
+  num_episodes: 2
   video: false           # eval videos (MUJOCO_GL=egl)
-  reference_runs: []     # results.json of single-task runs from scratch, for forward transfer
+  reference_paths: []    # results.json of single-task runs from scratch, for forward transfer
 
 logger:
   backend: wandb         # wandb | csv | none

@@ -12,10 +12,10 @@ env:
   max_episode_steps: 500
 
 model:
-  hidden: 256
+  num_cells: 256
   num_options: 4
   num_experts: 1024
-  top_k: 2
+  k: 2
   expert_hidden: 64
   gate: product_key
 
@@ -28,11 +28,11 @@ continual:
   memory_size: 1000000
 
 mer:
-  batches_per_step: 5
-  num_batches: 2
+  inner_batch_steps: 5
+  num_inner_batches: 2
 
 exploration:
-  annealing_frames: 200000
+  annealing_num_steps: 200000
 
 collector:
   frames_per_batch: 1000
@@ -40,7 +40,7 @@ collector:
 
 eval:
   interval_frames: 50000
-  episodes: 5
+  num_episodes: 5
 
 checkpoint:
   interval_frames: 50000

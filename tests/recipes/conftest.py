@@ -29,11 +29,17 @@ def recipe():
 
 @pytest.fixture(scope="module")
 def utils():
-    """The recipe's builders and updaters: ``(continual_soc_utils, continual_soc_updaters)``."""
-    yield from _from_recipes("continual_soc_utils", "continual_soc_updaters")
+    """The recipe's builders and helpers (updaters, logger, files), ``continual_soc_utils``."""
+    yield from _from_recipes("continual_soc_utils")
+
+
+@pytest.fixture(scope="module")
+def schema():
+    """The recipe's config schema and its checks (``validate_config``), ``continual_soc_schema``."""
+    yield from _from_recipes("continual_soc_schema")
 
 
 @pytest.fixture(scope="module")
 def io():
-    """The recipe's results and logging helpers, ``continual_soc_io``."""
+    """The recipe's continual results and expert-usage plot, ``continual_soc_io``."""
     yield from _from_recipes("continual_soc_io")

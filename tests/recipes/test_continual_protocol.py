@@ -24,9 +24,8 @@ def _run(recipe, tmp_path, overrides):
 
 def _replayed_modes(utils, cfg, run_dir) -> torch.Tensor:
     """The ``mode`` of every transition in the final checkpoint's replay memory."""
-    build, _ = utils
-    buffer = build.make_replay_buffer(cfg)
-    build.load_replay_buffer_state(buffer, load_checkpoint(run_dir / "checkpoint.pt")["buffer"])
+    buffer = utils.make_replay_buffer(cfg)
+    utils.load_replay_buffer_state(buffer, load_checkpoint(run_dir / "checkpoint.pt")["buffer"])
     return buffer[: len(buffer)]["mode"].reshape(-1)
 
 
@@ -76,15 +75,14 @@ def test_task_change_resets_the_optimizer_and_alpha_when_asked(
 ):
     """At the task change the optimizer state is cleared and log(alpha) set back to
     log(alpha_init); without the keys neither happens."""
-    _, updaters = utils
     cleared = []  # optimizer state sizes just before each reset
-    original = updaters.PlainUpdater.reset_optimizer
+    original = utils.PlainUpdater.reset_optimizer
 
     def spy(self):
         cleared.append(len(self.optimizer.state))
         original(self)
 
-    monkeypatch.setattr(updaters.PlainUpdater, "reset_optimizer", spy)
+    monkeypatch.setattr(utils.PlainUpdater, "reset_optimizer", spy)
     base = [*TINY, "algo=sac", "loss.alpha_init=0.5", "logger.backend=none"]
     log_alpha = {}
     for name, keys in (
@@ -104,14 +102,13 @@ def test_task_change_resets_the_optimizer_and_alpha_when_asked(
 
 
 def test_optimizer_reset_clears_adam_state(utils):
-    build, updaters = utils
     cfg = _compose([*TINY, "algo=sac"])
     from torchrl_options.envs import make_hidden_mode_env
 
     env = make_hidden_mode_env(["cartpole-balance"], seed=0)
-    agent = build.make_agent(cfg, env)
-    target = updaters.make_target_updater(cfg, agent.loss)
-    updater = updaters.PlainUpdater(agent.loss, target, cfg)
+    agent = utils.make_agent(cfg, env)
+    target = utils.make_target_updater(cfg, agent.loss)
+    updater = utils.PlainUpdater(agent.loss, target, cfg)
     with torch.no_grad():
         batch = env.rollout(40, agent.policy)
     updater.update(batch.reshape(-1)[:32])
@@ -137,10 +134,9 @@ def test_optimizer_reset_clears_adam_state(utils):
         (["continual.reset_alpha=maybe"], "continual.reset_alpha must be true or false"),
     ],
 )
-def test_bad_protocol_keys_are_config_errors(utils, overrides, message):
-    build, _ = utils
-    with pytest.raises(build.ConfigError, match=message):
-        build.validate_config(_compose([*TINY, *overrides]))
+def test_bad_protocol_keys_are_config_errors(schema, overrides, message):
+    with pytest.raises(schema.ConfigError, match=message):
+        schema.validate_config(_compose([*TINY, *overrides]))
 
 
 @pytest.mark.parametrize(
@@ -153,16 +149,15 @@ def test_bad_protocol_keys_are_config_errors(utils, overrides, message):
         ("balance_hang", ["cartpole-balance", "cartpole-hang"], 24_000),
     ],
 )
-def test_sequences_name_their_tasks_and_stream_length(utils, sequence, names, stream):
-    build, _ = utils
+def test_sequences_name_their_tasks_and_stream_length(utils, schema, sequence, names, stream):
     cfg = _compose([f"sequence={sequence}"])
-    build.validate_config(cfg)
-    assert build.task_names(cfg) == names
-    assert build.sequence_name(cfg) == sequence
-    assert build.stream_frames(cfg) == stream  # every method of a sequence gets this budget
+    schema.validate_config(cfg)
+    assert utils.task_names(cfg) == names
+    assert utils.sequence_name(cfg) == sequence
+    assert schema.stream_frames(cfg) == stream  # every method of a sequence gets this budget
     # tasks overridden on the command line are not that sequence any more
     custom = _compose([f"sequence={sequence}", "env.tasks=[cartpole-swingup]"])
-    assert build.sequence_name(custom) == "custom:cartpole-swingup"
+    assert utils.sequence_name(custom) == "custom:cartpole-swingup"
 
 
 def test_conflicting_reward_modes_pay_nothing_on_the_wrong_side():
@@ -229,7 +224,7 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
         "sac+reset_optimizer+reset_alpha",
     ],
 )
-def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
+def test_sweep_method_labels_round_trip_through_the_recipe(utils, schema, label):
     """benchmarks/continual_sweep.py's run folder names are the ``method`` results.json gives."""
     import importlib.util
     from pathlib import Path
@@ -238,7 +233,6 @@ def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
     spec = importlib.util.spec_from_file_location("continual_sweep", path)
     sweep = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sweep)
-    build, _ = utils
     cfg = _compose(sweep.method_overrides(label))
-    build.validate_config(cfg)
-    assert build.method_label(cfg) == label
+    schema.validate_config(cfg)
+    assert utils.method_label(cfg) == label

@@ -36,14 +36,14 @@ TINY_BUDGET = [
     "optim.updates_per_batch=2",
     "optim.init_random_frames=50",
     "optim.batch_size=32",
-    "model.hidden=32",
+    "model.num_cells=32",
     "model.num_experts=4",
     "model.expert_hidden=16",
     "continual.memory_size=1000",
     "eval.interval_frames=50",
-    "eval.episodes=1",
+    "eval.num_episodes=1",
     "checkpoint.interval_frames=100",
-    "exploration.annealing_frames=100",
+    "exploration.annealing_num_steps=100",
 ]
 TINY = [f"env.tasks={TASKS}", *TINY_BUDGET]
 
@@ -160,15 +160,15 @@ BAD_CONFIGS = [
     ("algo=ppo", "unknown algo 'ppo'"),
     ("env.tasks=[cartpole-nope]", "env.tasks"),
     ("env.frames_per_task=0", "env.frames_per_task must be a positive integer"),
-    ("model.top_k=99", "model.top_k must be in [1, model.num_experts=16]"),
-    ("mer.within_batch_beta=0", "mer.within_batch_beta must be in (0, 1]"),
+    ("model.k=99", "model.k must be in [1, model.num_experts=16]"),
+    ("mer.within_batch_meta_lr=0", "mer.within_batch_meta_lr must be in (0, 1]"),
     ("exploration.eps_init=2", "eps_init"),
 ]
 
 
 @pytest.mark.parametrize("override, message", BAD_CONFIGS)
 def test_bad_config_raises_config_error_naming_the_key(recipe, override, message):
-    from continual_soc_utils import ConfigError, validate_config
+    from continual_soc_schema import ConfigError, validate_config
 
     with pytest.raises(ConfigError) as info:
         validate_config(_compose([override]))
@@ -212,8 +212,7 @@ def test_sigkill_then_resume_completes_with_the_checkpointed_buffer(recipe, tmp_
     killed_at = saved["progress"]["frames"]
     assert 0 < killed_at < 600 and not (run_dir / "results.json").exists()
     # the buffer the checkpoint holds, rebuilt independently of the recipe's resume path
-    from continual_soc_io import buffer_fingerprint
-    from continual_soc_utils import make_replay_buffer
+    from continual_soc_utils import buffer_fingerprint, make_replay_buffer
 
     buffer = make_replay_buffer(_compose(args))
     buffer.load_state_dict(saved["buffer"])

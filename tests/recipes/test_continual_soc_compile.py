@@ -24,14 +24,13 @@ from tests.recipes.test_continual_soc_device import TINY, _compose
         ),
     ],
 )
-def test_bad_compile_config_is_refused(utils, overrides, match):
-    u, _ = utils
-    with pytest.raises(u.ConfigError, match=match):
-        u.validate_config(_compose([*TINY, *overrides]))
+def test_bad_compile_config_is_refused(schema, overrides, match):
+    with pytest.raises(schema.ConfigError, match=match):
+        schema.validate_config(_compose([*TINY, *overrides]))
 
 
-def _agent(u, cfg):
-    u.validate_config(cfg)
+def _agent(u, schema, cfg):
+    schema.validate_config(cfg)
     env = u.make_env(cfg, seed=0)
     try:
         return u.make_agent(cfg, env)
@@ -41,15 +40,13 @@ def _agent(u, cfg):
 
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
 @pytest.mark.parametrize("compiled", [False, True])
-def test_compile_key_reaches_the_updater(utils, algo, compiled):
-    u, updaters = utils
+def test_compile_key_reaches_the_updater(utils, schema, algo, compiled):
+    u = utils
     cfg = _compose([f"algo={algo}", f"compile.compile={str(compiled).lower()}", *TINY])
-    agent = _agent(u, cfg)
+    agent = _agent(u, schema, cfg)
     buffer = u.make_replay_buffer(cfg)
-    updater = updaters.make_updater(
-        cfg, agent.loss, buffer, updaters.make_target_updater(cfg, agent.loss)
-    )
-    if u.uses_mer(algo):
+    updater = u.make_updater(cfg, agent.loss, buffer, u.make_target_updater(cfg, agent.loss))
+    if schema.uses_mer(algo):
         call = updater.mer._loss_call
         assert (call is not agent.loss) == compiled
     else:
@@ -58,10 +55,10 @@ def test_compile_key_reaches_the_updater(utils, algo, compiled):
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_compile_key_compiles_the_collection_policy(utils, compiled):
-    u, _ = utils
+def test_compile_key_compiles_the_collection_policy(utils, schema, compiled):
+    u = utils
     cfg = _compose(["algo=soc_moe", f"compile.compile={str(compiled).lower()}", *TINY])
-    agent = _agent(u, cfg)
+    agent = _agent(u, schema, cfg)
     collector = u.make_collector(cfg, agent.policy, start_frames=0, total_frames=100)
     try:
         # torchrl's own switch: the Collector wraps its policy in torch.compile (dynamo compiles

@@ -28,8 +28,8 @@ def _refused(config, overrides: list[str]) -> str:
     """The one-line message ``validate_config`` refuses ``overrides`` with."""
     schema, utils = config
     assert utils.ConfigError is schema.ConfigError  # one error class, importable from both
-    with pytest.raises(utils.ConfigError) as info:
-        utils.validate_config(_compose(overrides))
+    with pytest.raises(schema.ConfigError) as info:
+        schema.validate_config(_compose(overrides))
     message = str(info.value)
     assert "\n" not in message, message
     return message
@@ -44,7 +44,7 @@ ISSUE_CASES = [
     (["loss.alpha_init=-1"], "loss.alpha_init must be a finite number > 0, got -1"),
     (["mer.inner_lr=-1"], "mer.inner_lr must be a finite number > 0, got -1"),
     (["optim.max_grad_norm=-1"], "optim.max_grad_norm must be a finite number > 0, got -1"),
-    (["exploration.annealing_frames=-5"], "exploration.annealing_frames must be a positive"),
+    (["exploration.annealing_num_steps=-5"], "exploration.annealing_num_steps must be a positive"),
     (
         ["env.tasks=[cartpole-balance,walker-walk]"],
         "env.tasks must all be tasks of one dm_control domain (one env, one observation and "
@@ -89,13 +89,13 @@ MORE_CASES = [
     (["env.frame_skip=1.5"], "env.frame_skip must be a positive integer, got 1.5"),
     (["optim.batch_size=true"], "optim.batch_size must be a positive integer, got True"),
     (["exploration.eps_end=-0.1"], "exploration.eps_end must be in [0, 1], got -0.1"),
-    (["mer.across_batch_gamma=0"], "mer.across_batch_gamma must be in (0, 1], got 0"),
+    (["mer.across_batch_meta_lr=0"], "mer.across_batch_meta_lr must be in (0, 1], got 0"),
     (["model.sharing=all"], "model.sharing must be one of components, options, none, got 'all'"),
     (["collector.launcher=slurm"], "collector.launcher must be one of mp, submitit"),
     (["logger.mode=sometimes"], "logger.mode must be one of auto, online, offline"),
     (["continual.reset_optimizer=1"], "continual.reset_optimizer must be true or false, got 1"),
     (["env.observable_mode=yes"], "env.observable_mode must be true or false, got 'yes'"),
-    (["eval.reference_runs=somefile"], "eval.reference_runs must be a list of paths"),
+    (["eval.reference_paths=somefile"], "eval.reference_paths must be a list of paths"),
     (["+mer.memory_size=5"], "unknown key mer.memory_size: it is now continual.memory_size"),
     (["+foo=1"], "unknown key foo; the config accepts: algo, modular, seed,"),
     (["~env.tasks"], "env.tasks is missing: it must be a list of tasks"),
@@ -127,10 +127,10 @@ def test_every_shipped_config_and_sequence_passes_and_comes_back_typed(
 ):
     from hydra import compose, initialize_config_dir
 
-    schema, utils = config
+    schema, _ = config
     with initialize_config_dir(config_dir=str(RECIPES_CONFIG), version_base="1.3"):
         cfg = compose(config_name, overrides=[*overrides, "optim.lr=1"])
-    typed = utils.validate_config(cfg)
+    typed = schema.validate_config(cfg)
     assert isinstance(typed.optim.lr, float) and typed.optim.lr == 1.0  # 1 -> 1.0
     # the schema and the yaml name the same keys (neither has one the other lacks)
     assert _key_tree(typed) == _key_tree(cfg)
@@ -147,9 +147,9 @@ def _key_tree(cfg) -> dict:
 
 
 def test_the_sequence_files_compose_under_the_schema(config):
-    _, utils = config
+    schema, _ = config
     for sequence in sorted(p.stem for p in (RECIPES_CONFIG / "sequence").glob("*.yaml")):
-        utils.validate_config(_compose([f"sequence={sequence}"]))
+        schema.validate_config(_compose([f"sequence={sequence}"]))
 
 
 def _results_json(path, task="cartpole-balance", curve=((0, 1.0), (100, 5.0))):
@@ -176,15 +176,15 @@ def _results_json(path, task="cartpole-balance", curve=((0, 1.0), (100, 5.0))):
 )
 def test_reference_runs_are_read_before_training(config, tmp_path, make, reason):
     path = make(tmp_path)
-    message = _refused(config, [f"eval.reference_runs=[{path}]"])
-    assert message.startswith(f"eval.reference_runs[0]='{path}' must be a readable results.json")
+    message = _refused(config, [f"eval.reference_paths=[{path}]"])
+    assert message.startswith(f"eval.reference_paths[0]='{path}' must be a readable results.json")
     assert reason in message
 
 
 def test_a_readable_reference_run_passes(config, tmp_path):
-    _, utils = config
+    schema, _ = config
     good = _results_json(tmp_path / "ref.json")
-    utils.validate_config(_compose([f"eval.reference_runs=[{good}]"]))
+    schema.validate_config(_compose([f"eval.reference_paths=[{good}]"]))
 
 
 @pytest.mark.parametrize(
@@ -192,6 +192,7 @@ def test_a_readable_reference_run_passes(config, tmp_path):
     [
         ("env.frames_per_tasks=99", "unknown key env.frames_per_tasks (did you mean"),
         ("mer.memory_size=5", "unknown key mer.memory_size: it is now continual.memory_size"),
+        ("model.top_k=2", "unknown key model.top_k: it is now model.k"),
         ("sequence=nope", "Could not find 'sequence/nope'; Available options in 'sequence': "),
     ],
 )
@@ -226,7 +227,7 @@ def _run(tmp_path, override: str) -> subprocess.CompletedProcess:
         ("env.tasks=[cartpole-balance,walker-walk]", "env.tasks must all be tasks of one"),
         ("+env.frames_per_tasks=99", "unknown key env.frames_per_tasks"),
         ("env.frames_per_tasks=99", "unknown key env.frames_per_tasks"),  # hydra's own error
-        ("eval.reference_runs=[absent.json]", "eval.reference_runs[0]='absent.json'"),
+        ("eval.reference_paths=[absent.json]", "eval.reference_paths[0]='absent.json'"),
         ("sequence=nope", "Could not find 'sequence/nope'"),
     ],
 )

@@ -21,7 +21,7 @@ TINY = [
     "env.max_episode_steps=25",
     "collector.frames_per_batch=50",
     "optim.batch_size=32",
-    "model.hidden=32",
+    "model.num_cells=32",
     "model.num_experts=4",
     "model.expert_hidden=16",
     "continual.memory_size=1000",
@@ -52,10 +52,10 @@ def _leaves_off_device(td, device: torch.device) -> list[str]:
     [("sac", []), ("soc_moe_mer", []), ("soc_moe", ["modular=true"])],
     ids=["sac", "soc_moe_mer", "soc_moe-modular"],
 )
-def test_builders_put_the_learner_on_cfg_device(utils, algo, extra):
-    u, updaters = utils
+def test_builders_put_the_learner_on_cfg_device(utils, schema, algo, extra):
+    u = utils
     cfg = _compose([f"algo={algo}", "device=cpu", *TINY, *extra])
-    u.validate_config(cfg)
+    schema.validate_config(cfg)
     device = torch.device(cfg.device)
 
     env = u.make_env(cfg, seed=0)
@@ -87,16 +87,14 @@ def test_builders_put_the_learner_on_cfg_device(utils, algo, extra):
     buffer.extend(data.reshape(-1))
     batch = buffer.sample()
     assert not _leaves_off_device(batch, device)
-    updater = updaters.make_updater(
-        cfg, agent.loss, buffer, updaters.make_target_updater(cfg, agent.loss)
-    )
+    updater = u.make_updater(cfg, agent.loss, buffer, u.make_target_updater(cfg, agent.loss))
     logs = updater.update(batch)
     assert not _off_device(logs.items(), device)
 
 
 def test_replay_storage_follows_cfg_device(utils):
     # a device other than the storage's default ("cpu") shows that cfg.device reaches it
-    u, _ = utils
+    u = utils
     for algo in ("sac", "sac_mer"):
         buffer = u.make_replay_buffer(_compose([f"algo={algo}", "device=meta", *TINY]))
         assert buffer.storage.device == torch.device("meta"), algo
@@ -111,10 +109,9 @@ def test_replay_storage_follows_cfg_device(utils):
         ("nonsense", "device='nonsense' is not a torch device"),
     ],
 )
-def test_unavailable_device_is_a_config_error(utils, device, message):
-    u, _ = utils
-    with pytest.raises(u.ConfigError) as info:
-        u.validate_config(_compose([f"device={device}"]))
+def test_unavailable_device_is_a_config_error(schema, device, message):
+    with pytest.raises(schema.ConfigError) as info:
+        schema.validate_config(_compose([f"device={device}"]))
     assert message in str(info.value) and "\n" not in str(info.value)
 
 

@@ -21,7 +21,7 @@ def _results(io, evaluations, tasks):
     )
 
 
-def test_results_report_continual_world_forgetting_and_gem_backward_transfer(io):
+def test_results_report_continual_world_forgetting_and_gem_backward_transfer(io, utils):
     tasks = ["a", "b"]
     # normalised R = [[0.8, 0.1], [0.5, 0.9]]
     results = _results(io, [{"a": 8.0, "b": 1.0}, {"a": 5.0, "b": 9.0}], tasks)
@@ -29,15 +29,15 @@ def test_results_report_continual_world_forgetting_and_gem_backward_transfer(io)
     assert metrics["forgetting"] == pytest.approx(0.15)  # ((0.8 - 0.5) + 0) / 2
     assert metrics["backward_transfer"] == pytest.approx(-0.3)  # (0.5 - 0.8) / 1
     assert json.loads(json.dumps(results))["metrics"] == metrics  # what results.json holds
-    table = io.summary_table(tasks, np.asarray(results["R_raw"]), metrics)
+    table = utils.summary_table(tasks, np.asarray(results["R_raw"]), metrics)
     rows = {line.split()[0]: line.split()[1] for line in table.splitlines()[4:] if line}
     assert rows["forgetting"] == "0.150" and rows["backward_transfer"] == "-0.300"
 
 
-def test_one_task_has_zero_forgetting_and_no_backward_transfer(io):
+def test_one_task_has_zero_forgetting_and_no_backward_transfer(io, utils):
     results = _results(io, [{"a": 4.0}], ["a"])
     metrics = results["metrics"]
     assert metrics["forgetting"] == 0.0 and metrics["backward_transfer"] is None
     json.dumps(results, allow_nan=False)  # strict JSON: no NaN
-    table = io.summary_table(["a"], np.asarray(results["R_raw"]), metrics)
+    table = utils.summary_table(["a"], np.asarray(results["R_raw"]), metrics)
     assert "backward_transfer           n/a" in table

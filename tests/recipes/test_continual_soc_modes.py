@@ -117,7 +117,7 @@ def test_resume_keeps_the_modes_names(recipe, tmp_path, monkeypatch):
     assert results["curves"][names[0]][0][0] == 0
 
     # a checkpoint of other tasks is refused, naming both task lists
-    from continual_soc_utils import ConfigError
+    from continual_soc_schema import ConfigError
 
     other = [o for o in overrides if not o.startswith("env.tasks=")]
     with pytest.raises(ConfigError, match="was trained on tasks"):
@@ -145,7 +145,7 @@ def test_resume_keeps_the_modes_names(recipe, tmp_path, monkeypatch):
     ids=["string-and-dict", "dict-key-order", "name-clash", "not-a-list"],
 )
 def test_validate_config_compares_tasks_by_mode_name(recipe, tasks, message):
-    from continual_soc_utils import ConfigError, validate_config
+    from continual_soc_schema import ConfigError, validate_config
 
     with pytest.raises(ConfigError) as info:
         validate_config(_compose([f"env.tasks={tasks}"]))
