@@ -2,9 +2,14 @@
 
 import numpy as np
 import pytest
+import torch
 from matplotlib.image import imread
 
-from torchrl_options.evaluation import plot_learning_curves, plot_performance_matrix
+from torchrl_options.evaluation import (
+    plot_expert_usage,
+    plot_learning_curves,
+    plot_performance_matrix,
+)
 
 
 def _assert_png(path):
@@ -35,3 +40,12 @@ def test_learning_curves_with_boundaries_are_written(tmp_path):
         plot_learning_curves({"a": ([0, 1], [0.0])}, tmp_path / "bad.png")
     with pytest.raises(ValueError, match="at least one curve"):
         plot_learning_curves({}, tmp_path / "none.png")
+
+
+def test_expert_usage_heatmaps_one_panel_per_layer(tmp_path):
+    usage = {"": torch.rand(3, 8), "critic": np.full((2, 4), 0.25)}  # tensors or arrays
+    path = plot_expert_usage(usage, tmp_path / "sub" / "usage.png", "expert usage per option")
+    assert path == tmp_path / "sub" / "usage.png"
+    _assert_png(path)
+    assert plot_expert_usage({}, tmp_path / "none.png") is None
+    assert not (tmp_path / "none.png").exists()

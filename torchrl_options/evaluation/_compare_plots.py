@@ -1,13 +1,12 @@
-"""The outputs of :mod:`torchrl_options.evaluation.compare`: ``comparison.md``, the PNG plots
-(interval estimates, probabilities of improvement, learning curves with seed CIs, seed-averaged
-``R``) of each task sequence, and their upload to one W&B run.
+"""The PNG plots of :mod:`torchrl_options.evaluation.compare` for each task sequence: interval
+estimates, probabilities of improvement, learning curves with seed CIs, seed-averaged ``R``.
 
 Like :mod:`torchrl_options.evaluation.plots`, these draw on ``matplotlib.figure.Figure`` with the
 Agg canvas (no ``pyplot``, no global backend switch). The interval plots are drawn in the style
 of ``rliable.plot_utils.plot_interval_estimates`` (a bar from the lower to the upper bound of
 the CI, a tick at the point estimate), but on the object API and with undefined CIs (a method
 with one seed) drawn as a point only. The learning-curve bands are stratified-bootstrap 95 %
-CIs of the mean across seeds, computed with ``rliable.library.get_interval_estimates``.
+CIs of the mean across seeds (:func:`~torchrl_options.evaluation.intervals.mean_band`).
 """
 
 from __future__ import annotations
@@ -24,14 +23,13 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from torchrl_options.evaluation.intervals import mean_band
 from torchrl_options.evaluation.metrics import dm_control_return_range, normalize_returns
 from torchrl_options.evaluation.plots import _save, plot_performance_matrix
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "log_to_wandb",
-    "markdown_report",
     "plot_comparison_curves",
     "plot_comparison_intervals",
     "plot_sequence",
@@ -137,24 +135,6 @@ def _normalized_curve(run: Mapping[str, Any], task: str) -> tuple[np.ndarray, np
     return points[:, 0], normalize_returns(points[:, 1], low, high)
 
 
-def _mean_band(
-    values: np.ndarray, reps: int, seed: int, confidence: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pointwise stratified-bootstrap CI of the mean over seeds (rows) of ``values``."""
-    from rliable import library
-
-    from torchrl_options.evaluation.compare import seeded_global_numpy
-
-    with seeded_global_numpy(seed):
-        _, interval = library.get_interval_estimates(
-            {"curve": values},
-            lambda scores: np.mean(scores, axis=0),
-            reps=reps,
-            confidence_interval_size=confidence,
-        )
-    return interval["curve"][0], interval["curve"][1]
-
-
 def plot_comparison_curves(
     runs: Mapping[str, Sequence[Mapping[str, Any]]],
     tasks: Sequence[str],
@@ -217,7 +197,7 @@ def plot_comparison_curves(
             color = f"C{number % 10}"
             axes.plot(grid, values.mean(axis=0), color=color, label=f"{method} (n={len(curves)})")
             if len(curves) >= 2:
-                low, high = _mean_band(values, reps, seed + number, confidence)
+                low, high = mean_band(values, reps=reps, seed=seed + number, confidence=confidence)
                 axes.fill_between(grid, low, high, color=color, alpha=0.2, linewidth=0)
         if frames_per_task:
             for i in range(1, len(tasks)):
@@ -232,63 +212,6 @@ def plot_comparison_curves(
         figure.suptitle(title, fontsize=10)
     figure.tight_layout()
     return _save(figure, path)
-
-
-def _fmt(value: Any) -> str:
-    return f"{value:.3f}" if value is not None and math.isfinite(value) else "n/a"
-
-
-def _fmt_ci(point: Any, ci: Sequence[Any]) -> str:
-    return f"{_fmt(point)} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
-
-
-def markdown_report(summary: Mapping[str, Any]) -> str:
-    """``comparison.md``: one table per sequence (a row per metric and method)."""
-    lines = [
-        "# Comparison",
-        "",
-        f"Mean and IQM across seeds with {summary['confidence']:.0%} stratified-bootstrap CIs "
-        f"(rliable, {summary['reps']} replications, seed {summary['seed']}); P(X > baseline) is "
-        "the probability that a seed of the method beats a seed of the baseline "
-        "(for ↓ metrics, computed on the negated scores). n/a: undefined (fewer than 2 seeds, "
-        "or no run reports the metric).",
-    ]
-    for sequence, seq in summary["sequences"].items():
-        methods = seq["methods"]
-        base = seq["baseline"]
-        seeds = ", ".join(f"{m} {e['n_seeds']}" for m, e in methods.items())
-        lines += ["", f"## Sequence `{sequence}`", ""]
-        lines.append(f"- tasks: {' → '.join(seq['tasks'])}")
-        budget = f"{seq['frames']} frames" if seq["frames"] is not None else "unknown frames"
-        if seq["frames_per_task"] is not None:
-            budget += f" ({seq['frames_per_task']} per task)"
-        lines.append(f"- frame budget: {budget}")
-        lines.append(f"- seeds: {seeds}")
-        memory = {m: e["memory"] for m, e in methods.items() if e["memory"]}
-        if memory:
-            lines.append("- memory budget: " + "; ".join(f"{m}: {t}" for m, t in memory.items()))
-        poi_header = f"P({{method}} > {base}) [CI]" if base else "P(improvement) [CI]"
-        lines += [
-            "",
-            f"| metric | method | seeds | mean [CI] | IQM [CI] | {poi_header.format(method='X')} |",
-            "|---|---|---|---|---|---|",
-        ]
-        for metric in seq["metrics"]:
-            arrow = "↑" if metric["higher_is_better"] else "↓ (lower is better; P on −scores)"
-            for number, (method, entry) in enumerate(methods.items()):
-                est = entry["metrics"][metric["key"]]
-                poi = est["poi"]
-                poi_text = "baseline" if method == base else "n/a"
-                if poi is not None:
-                    poi_text = _fmt_ci(poi["value"], poi["ci"])
-                label = f"{metric['label']} {arrow}" if number == 0 else ""
-                lines.append(
-                    f"| {label} | {method} | {est['n']} | {_fmt_ci(est['mean'], est['mean_ci'])} "
-                    f"| {_fmt_ci(est['iqm'], est['iqm_ci'])} | {poi_text} |"
-                )
-        if seq.get("plots"):
-            lines += ["", *[f"![{Path(p).stem}]({p})" for p in seq["plots"]]]
-    return "\n".join(lines) + "\n"
 
 
 def plot_sequence(
@@ -352,45 +275,3 @@ def plot_sequence(
             )
         )
     return [p.relative_to(out_dir).as_posix() for p in paths]
-
-
-def log_to_wandb(summary: Mapping[str, Any], out_dir: Path, project: str) -> dict[str, Any]:
-    """Logs the tables and plots to one W&B run (mode: ``WANDB_MODE``, else online only with
-    ``WANDB_API_KEY`` set, as the recipe's ``logger.mode=auto``)."""
-    import wandb
-
-    mode = os.environ.get("WANDB_MODE") or (
-        "online" if os.environ.get("WANDB_API_KEY") else "offline"
-    )
-    mode = "offline" if mode == "dryrun" else mode
-    config = {k: summary[k] for k in ("baseline", "reps", "seed", "confidence")}
-    run = wandb.init(
-        project=project,
-        name="comparison",
-        job_type="comparison",
-        dir=str(out_dir),
-        mode=mode,
-        config={**config, "sequences": list(summary["sequences"])},
-    )
-    columns = ["metric", "method", "seeds", "mean", "mean_low", "mean_high", "iqm", "iqm_low"]
-    columns += ["iqm_high", "poi", "poi_low", "poi_high", "higher_is_better"]
-    for sequence, seq in summary["sequences"].items():
-        data = []
-        for metric in seq["metrics"]:
-            for method, entry in seq["methods"].items():
-                est = entry["metrics"][metric["key"]]
-                poi = est["poi"] or {"value": None, "ci": [None, None]}
-                row = [metric["key"], method, est["n"], est["mean"], *est["mean_ci"], est["iqm"]]
-                row += [*est["iqm_ci"], poi["value"], *poi["ci"], metric["higher_is_better"]]
-                data.append(row)  # the summary is JSON-ready: None for NaN
-        payload: dict[str, Any] = {
-            f"comparison/{sequence}": wandb.Table(columns=columns, data=data)
-        }
-        for plot in seq["plots"]:
-            payload[f"plots/{sequence}/{Path(plot).stem}"] = wandb.Image(str(out_dir / plot))
-        run.log(payload)
-    info = {"id": run.id, "mode": mode, "url": getattr(run, "url", None), "dir": None}
-    if mode != "disabled":  # offline: ``wandb sync <dir>`` uploads it
-        info["dir"] = str(Path(run.dir).parent)
-    run.finish()
-    return info

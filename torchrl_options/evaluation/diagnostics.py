@@ -20,9 +20,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from matplotlib.figure import Figure
 
-from torchrl_options.evaluation.plots import _save  # the package's one PNG writer (Agg canvas)
+from torchrl_options.evaluation._diagnostics_plots import plot_diagnostics
 
 logger = logging.getLogger(__name__)
 
@@ -221,13 +220,7 @@ class ContinualDiagnostics:
 
     def expert_overlap(self) -> dict[str, np.ndarray]:
         """``{layer: [G, T, T]}`` histogram intersection of the tasks' routing per gate."""
-        out = {}
-        for name, table in self.expert_usage().items():
-            mass = table.sum(axis=-1, keepdims=True)  # NaN for unrecorded tasks
-            with np.errstate(invalid="ignore", divide="ignore"):
-                p = np.where(mass > 0, table / mass, np.nan).transpose(1, 0, 2)  # [G, T, E]
-            out[name] = np.minimum(p[:, :, None, :], p[:, None, :, :]).sum(axis=-1)
-        return out
+        return _overlap(self.expert_usage())
 
     def _task_of(self, frame: int) -> int | None:
         if self.task_boundaries is None:  # known only when there is one task
@@ -265,9 +258,10 @@ class ContinualDiagnostics:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (``None`` where a value is undefined), lists aligned with ``tasks``."""
-        overlap = self.expert_overlap()
+        tables = self.expert_usage()
+        overlap = _overlap(tables)
         experts = {}
-        for name, table in self.expert_usage().items():
+        for name, table in tables.items():
             per_gate = [_off_diagonal_mean(m) for m in overlap[name]]
             defined = [v for v in per_gate if math.isfinite(v)]
             experts[name] = {
@@ -326,102 +320,26 @@ class ContinualDiagnostics:
         gate: tasks x experts), ``expert_overlap.png`` (per layer and gate: tasks x tasks, when
         two or more tasks have expert records) and ``grad_cosine.png`` (smoothed curve, task
         boundaries, zero line). A plot without data is skipped."""
-        out_dir, names, paths = Path(out_dir), self.tasks, []
-        usage = self.option_usage()
-        if usage.size and np.isfinite(usage).any():
-            figure = Figure(figsize=(max(3.0, 0.7 * usage.shape[1] + 2.5), 0.5 * len(names) + 1.8))
-            axes = figure.add_subplot(1, 1, 1)
-            _heatmap(figure, axes, usage, names, [str(o) for o in range(usage.shape[1])], 16)
-            axes.set_xlabel("option")
-            axes.set_title("option usage per task")
-            paths.append(_save(figure, out_dir / "option_usage.png"))
         tables = self.expert_usage()
-        if tables:
-
-            def draw_usage(figure, axes, label, table):
-                totals = np.nansum(table, axis=0)
-                shown = np.sort(np.argsort(-totals, kind="stable")[: self.max_plot_experts])
-                _heatmap(figure, axes, table[:, shown], names, [str(e) for e in shown], 0)
-                more = f" (top {shown.size} of {totals.size})" if shown.size < totals.size else ""
-                axes.set_title(f"{label}{more}", fontsize=8)
-                axes.set_xlabel("expert")
-
-            experts = min(self.max_plot_experts, max(t.shape[2] for t in tables.values()))
-            size = (min(9.0, 0.2 * experts + 2.0), 0.35 * len(names) + 1.4)
-            title = "expert usage per task (gate = option; component x option when modular)"
-            layers = {name: t.transpose(1, 0, 2) for name, t in tables.items()}
-            path = out_dir / "expert_usage_by_task.png"
-            paths.append(_grid(layers, size, title, path, draw_usage))
-        if sum(r is not None for r in self._expert_usage) >= 2:
-
-            def draw_overlap(figure, axes, label, matrix):
-                _heatmap(figure, axes, matrix, names, names, 10, rotate=True)
-                axes.set_title(label, fontsize=8)
-
-            size = (0.45 * len(names) + 3.0, 0.45 * len(names) + 2.0)
-            title = "expert overlap between tasks (1 = same experts, 0 = disjoint)"
-            path = out_dir / "expert_overlap.png"
-            paths.append(_grid(self.expert_overlap(), size, title, path, draw_overlap))
-        if self._cosines:
-            paths.append(self._plot_cosine(out_dir / "grad_cosine.png"))
-        return paths
-
-    def _plot_cosine(self, path: Path) -> Path:
-        frames, values = self._sorted_cosines()
-        window = max(1, values.size // 50)
-        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
-        figure = Figure(figsize=(7.0, 3.5))
-        axes = figure.add_subplot(1, 1, 1)
-        axes.plot(frames, values, color="tab:blue", alpha=0.25, linewidth=0.6, label="per batch")
-        axes.plot(frames[window - 1 :], smooth, color="tab:blue", label=f"mean of {window}")
-        axes.axhline(0.0, color="black", linewidth=0.8)
-        starts = [0, *(self.task_boundaries or ())]
-        for start, task in zip(starts, self.tasks if self.task_boundaries else ()):
-            if start:
-                axes.axvline(float(start), color="grey", linestyle="--", linewidth=0.8)
-            axes.text(
-                start,
-                0.98,
-                f" {task}",
-                transform=axes.get_xaxis_transform(),
-                fontsize=7,
-                va="top",
-                color="grey",
-            )
-        axes.set_ylim(min(-0.1, float(values.min()) - 0.05), max(0.1, float(values.max()) + 0.15))
-        axes.set_xlabel("frames")
-        axes.set_ylabel("cos(g_current, g_memory)")
-        axes.set_title("MER gradient alignment (< 0: interference, > 0: transfer)")
-        axes.legend(fontsize=8, loc="lower right")
-        return _save(figure, path)
+        recorded = sum(r is not None for r in self._expert_usage)
+        return plot_diagnostics(
+            out_dir,
+            self.tasks,
+            option_usage=self.option_usage(),
+            expert_usage=tables,
+            expert_overlap=_overlap(tables) if recorded >= 2 else None,
+            grad_cosine=self._sorted_cosines() if self._cosines else None,
+            task_boundaries=self.task_boundaries,
+            max_plot_experts=self.max_plot_experts,
+        )
 
 
-def _grid(layers: dict[str, np.ndarray], size, title: str, path: Path, draw) -> Path:
-    """One panel per (layer, gate), ``draw(figure, axes, label, layers[name][gate])``; at most
-    four gates a row, each layer starting a new row."""
-    columns = min(4, max(len(t) for t in layers.values()))
-    rows = [
-        [(f"{name or 'moe'} gate {g}", t[g]) for g in range(first, min(first + columns, len(t)))]
-        for name, t in layers.items()
-        for first in range(0, len(t), columns)
-    ]
-    figure = Figure(figsize=(size[0] * columns, size[1] * len(rows) + 0.6), layout="constrained")
-    for r, row in enumerate(rows):
-        for c, (label, matrix) in enumerate(row):
-            draw(figure, figure.add_subplot(len(rows), columns, r * columns + c + 1), label, matrix)
-    figure.suptitle(title)
-    return _save(figure, path)
-
-
-def _heatmap(figure, axes, matrix, rows, columns, annotate_up_to: int, rotate: bool = False):
-    """A [0, 1] viridis heatmap (NaN blank), values printed when no side exceeds annotate_up_to."""
-    image = axes.imshow(np.ma.masked_invalid(matrix), cmap="viridis", vmin=0, vmax=1, aspect="auto")
-    figure.colorbar(image, ax=axes)
-    step = max(1, len(columns) // 16)
-    ticks = {"rotation": 45, "ha": "right"} if rotate else {}
-    axes.set_xticks(range(0, len(columns), step), labels=columns[::step], fontsize=7, **ticks)
-    axes.set_yticks(range(len(rows)), labels=rows, fontsize=7)
-    if max(matrix.shape) <= annotate_up_to:
-        for (i, j), value in np.ndenumerate(matrix):
-            if np.isfinite(value):
-                axes.text(j, i, f"{value:.2f}", ha="center", va="center", color="w", fontsize=7)
+def _overlap(tables: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``{layer: [G, T, T]}`` histogram intersection per gate of ``{layer: [T, G, E]}`` usage."""
+    out = {}
+    for name, table in tables.items():
+        mass = table.sum(axis=-1, keepdims=True)  # NaN for unrecorded tasks
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p = np.where(mass > 0, table / mass, np.nan).transpose(1, 0, 2)  # [G, T, E]
+        out[name] = np.minimum(p[:, :, None, :], p[:, None, :, :]).sum(axis=-1)
+    return out

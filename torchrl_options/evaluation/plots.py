@@ -1,4 +1,5 @@
-"""PNG plots of continual-learning results: the performance matrix and learning curves.
+"""PNG plots of continual-learning results: the performance matrix, learning curves and the
+routing frequencies of the Mixture-of-Experts layers, and the heatmap they all draw with.
 
 Uses matplotlib's object API with the Agg canvas (``matplotlib.figure.Figure`` +
 ``FigureCanvasAgg``) rather than ``pyplot``: no global backend switch, no display needed,
@@ -14,12 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["plot_performance_matrix", "plot_learning_curves"]
+__all__ = ["plot_expert_usage", "plot_learning_curves", "plot_performance_matrix"]
 
 
 def _save(figure: Figure, path: str | os.PathLike) -> Path:
@@ -29,6 +32,52 @@ def _save(figure: Figure, path: str | os.PathLike) -> Path:
     figure.savefig(path, format="png", dpi=100, bbox_inches="tight")
     logger.info("wrote %s", path)
     return path
+
+
+def _heatmap(
+    figure: Figure,
+    axes: Axes,
+    matrix: np.ndarray,
+    rows: Sequence[str],
+    columns: Sequence[str],
+    *,
+    value_range: tuple[float | None, float | None] = (None, None),
+    aspect: str | None = None,
+    annotate: bool = True,
+    fontsize: float | None = None,
+    max_column_ticks: int | None = None,
+    rotate_columns: bool = False,
+) -> None:
+    """The package's heatmap: viridis, NaN cells blank, a colour bar, labelled rows and columns.
+
+    Args:
+        figure, axes: where to draw.
+        matrix: ``[len(rows), len(columns)]`` values.
+        rows, columns: tick labels.
+
+    Keyword Args:
+        value_range: colour scale ``(vmin, vmax)``; ``None`` ends follow the data.
+        aspect: ``imshow``'s aspect (``None``: matplotlib's default, square cells).
+        annotate: print each finite value in its cell.
+        fontsize: size of the tick labels and cell values (``None``: matplotlib's tick size,
+            cell values 8).
+        max_column_ticks: label every ``len(columns) // max_column_ticks``-th column only.
+        rotate_columns: column labels at 45 degrees.
+    """
+    vmin, vmax = value_range
+    masked = np.ma.masked_invalid(matrix)
+    image = axes.imshow(masked, cmap="viridis", vmin=vmin, vmax=vmax, aspect=aspect)
+    figure.colorbar(image, ax=axes)
+    text = {} if fontsize is None else {"fontsize": fontsize}
+    step = 1 if max_column_ticks is None else max(1, len(columns) // max_column_ticks)
+    ticks = {"rotation": 45, "ha": "right"} if rotate_columns else {}
+    axes.set_xticks(range(0, len(columns), step), labels=columns[::step], **text, **ticks)
+    axes.set_yticks(range(len(rows)), labels=rows, **text)
+    if annotate:
+        size = 8 if fontsize is None else fontsize
+        for (i, j), value in np.ndenumerate(matrix):
+            if np.isfinite(value):
+                axes.text(j, i, f"{value:.2f}", ha="center", va="center", color="w", fontsize=size)
 
 
 def plot_performance_matrix(
@@ -73,18 +122,19 @@ def plot_performance_matrix(
     size = max(3.0, 0.9 * matrix.shape[1] + 2.0)
     figure = Figure(figsize=(size, 0.9 * matrix.shape[0] + 2.0))
     axes = figure.add_subplot(1, 1, 1)
-    vmin, vmax = value_range if value_range is not None else (None, None)
-    image = axes.imshow(np.ma.masked_invalid(matrix), cmap="viridis", vmin=vmin, vmax=vmax)
-    figure.colorbar(image, ax=axes)
-    axes.set_xticks(range(matrix.shape[1]), labels=names, rotation=45, ha="right")
     rows = [names[i] if i < len(names) else str(i) for i in range(matrix.shape[0])]
-    axes.set_yticks(range(matrix.shape[0]), labels=rows)
+    _heatmap(
+        figure,
+        axes,
+        matrix,
+        rows,
+        names,
+        value_range=value_range if value_range is not None else (None, None),
+        annotate=annotate,
+        rotate_columns=True,
+    )
     axes.set_xlabel("evaluated on task j")
     axes.set_ylabel("after training on task i")
-    if annotate:
-        for (i, j), value in np.ndenumerate(matrix):
-            if np.isfinite(value):
-                axes.text(j, i, f"{value:.2f}", ha="center", va="center", color="w", fontsize=8)
     if title:
         axes.set_title(title)
     return _save(figure, path)
@@ -141,4 +191,54 @@ def plot_learning_curves(
     axes.legend(fontsize=8)
     if title:
         axes.set_title(title)
+    return _save(figure, path)
+
+
+def plot_expert_usage(
+    usage: Mapping[str, Any], path: str | os.PathLike, title: str | None = None
+) -> Path | None:
+    """Writes one heatmap per MoE layer of its routing frequencies: gates (an option; a
+    (component, option) pair in the modular network) x experts.
+
+    Args:
+        usage: ``{layer name: [num_gates, num_experts]}`` frequencies, as
+            :func:`~torchrl_options.modules.moe_expert_usage` returns them (tensors or arrays).
+        path: output PNG path (parents are created).
+        title: figure title.
+
+    Returns:
+        the written path; ``None`` (nothing written) when ``usage`` is empty.
+
+    Examples:
+        >>> import tempfile, os, torch
+        >>> usage = {"moe": torch.tensor([[0.5, 0.5, 0.0], [0.0, 0.1, 0.9]])}
+        >>> plot_expert_usage(usage, os.path.join(tempfile.mkdtemp(), "u.png"), "usage").name
+        'u.png'
+        >>> plot_expert_usage({}, "unused.png") is None
+        True
+    """
+    if not usage:
+        return None
+    figure = Figure(figsize=(4 * len(usage), 3))
+    for index, (name, table) in enumerate(usage.items()):
+        matrix = torch.as_tensor(table).detach().cpu().numpy()
+        axes = figure.add_subplot(1, len(usage), index + 1)
+        gates, experts = (list(map(str, range(n))) for n in matrix.shape)
+        _heatmap(
+            figure,
+            axes,
+            matrix,
+            gates,
+            experts,
+            value_range=(0.0, None),
+            aspect="auto",
+            annotate=False,
+            max_column_ticks=8,
+        )
+        axes.set_xlabel("expert")
+        axes.set_ylabel("gate (option / component)")
+        axes.set_title(name or "moe", fontsize=8)
+    if title:
+        figure.suptitle(title)
+    figure.tight_layout()
     return _save(figure, path)
