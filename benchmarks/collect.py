@@ -23,7 +23,7 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
+import functools
 import os
 import time
 
@@ -31,8 +31,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import (  # noqa: E402
+    format_ratios,
+    make_parser,
+    round_ratios,
+    sac_actor,
+    seconds_per_call,
+    set_threads,
+)
 from dm_control import suite  # noqa: E402
-from tensordict.nn import NormalParamExtractor, TensorDictModule  # noqa: E402
 from torch import nn  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import (  # noqa: E402
@@ -43,7 +50,6 @@ from torchrl.envs import (  # noqa: E402
     SerialEnv,
     TransformedEnv,
 )
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal  # noqa: E402
 
 from torchrl_options.modules import make_option_agent, make_option_env  # noqa: E402
 
@@ -66,32 +72,6 @@ def raw_dm_control(frames: int, num_envs: int) -> float:
             if env.step(rng.uniform(spec.minimum, spec.maximum, spec.shape)).last():
                 env.reset()
     return steps * num_envs / (clock() - start)
-
-
-def sac_actor(
-    observation_dim: int,
-    action_spec,
-    num_cells: int,
-    depth: int,
-) -> ProbabilisticActor:
-    net = nn.Sequential(
-        MLP(
-            in_features=observation_dim,
-            out_features=2 * action_spec.shape[-1],
-            num_cells=num_cells,
-            depth=depth,
-            activation_class=nn.ReLU,
-        ),
-        NormalParamExtractor(),
-    )
-    return ProbabilisticActor(
-        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"],
-        spec=action_spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        return_log_prob=True,
-    )
 
 
 FIRST_BATCH_S: dict[str, float] = {}  # label -> wall seconds of the first (compiling) batch
@@ -132,15 +112,12 @@ def collector_fps(
 
 def per_call_us(module, td, n: int = 300) -> float:
     """Best-of-5 CPU microseconds per call of ``module`` on a copy of ``td``."""
-    for _ in range(20):
-        module(td.copy())
-    best = float("inf")
-    for _ in range(5):
-        start = clock()
-        for _ in range(n):
-            module(td.copy())
-        best = min(best, (clock() - start) / n * 1e6)
-    return best
+
+    def call():
+        return module(td.copy())
+
+    seconds_per_call(call, 20)  # warm-up
+    return min(seconds_per_call(call, n, clock=clock) for _ in range(5)) * 1e6
 
 
 def policy_breakdown(agent, sac, env) -> dict[str, float]:
@@ -165,7 +142,7 @@ def policy_breakdown(agent, sac, env) -> dict[str, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__, quick="600 frames, 1 repeat")
     parser.add_argument("--frames", type=int, default=3000)
     parser.add_argument("--frames-per-batch", type=int, default=240)
     parser.add_argument("--num-envs", type=int, default=1, help=">1: SerialEnv of that many")
@@ -175,8 +152,6 @@ def main() -> None:
     parser.add_argument("--num-cells", type=int, default=256)
     parser.add_argument("--depth", type=int, default=2, help="SAC actor hidden layers")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repetitions, best kept")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--quick", action="store_true", help="600 frames, 1 repeat")
     parser.add_argument(
         "--compile",
         action="store_true",
@@ -187,8 +162,7 @@ def main() -> None:
         args.frames, args.repeats = 600, 1
     global THREADS
     THREADS = args.threads
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+    set_threads(args.threads)
 
     def base_env():
         if args.num_envs == 1:
@@ -210,7 +184,14 @@ def main() -> None:
     specs = option_env()
     obs_dim = specs.observation_spec["observation"].shape[-1]
     action_spec = specs.action_spec[(0,) * (specs.action_spec.ndim - 1)]
-    sac = sac_actor(obs_dim, action_spec, args.num_cells, args.depth)
+    sac = sac_actor(
+        obs_dim,
+        action_spec,
+        num_cells=args.num_cells,
+        depth=args.depth,
+        activation_class=nn.ReLU,
+        spec_bounds=True,
+    )
     agent = make_option_agent(
         specs.observation_spec["observation"],
         action_spec,
@@ -220,27 +201,27 @@ def main() -> None:
         num_cells=args.num_cells,
         env=specs,
     )
-    runs = {
-        "raw dm_control": lambda: raw_dm_control(args.frames, args.num_envs),
-        "SAC actor, plain env": lambda: collector_fps(
-            plain_env, sac, args.frames, args.frames_per_batch
-        ),
-        "SAC actor, option env": lambda: collector_fps(
-            option_env, sac, args.frames, args.frames_per_batch
-        ),
-        "option policy": lambda: collector_fps(
-            option_env, agent.policy, args.frames, args.frames_per_batch
-        ),
-    }
-    if args.compile:
-        # The first compiled batch (the warm-up one) pays the compilation; timed apart.
-        runs["SAC actor, compiled"] = lambda: collector_fps(
-            plain_env, sac, args.frames, args.frames_per_batch, True, "SAC actor, compiled"
+    collected = [  # (label, env, policy, compiled by the Collector)
+        ("SAC actor, plain env", plain_env, sac, False),
+        ("SAC actor, option env", option_env, sac, False),
+        ("option policy", option_env, agent.policy, False),
+    ]
+    if args.compile:  # the first compiled batch (the warm-up one) pays the compilation: timed apart
+        collected += [
+            ("SAC actor, compiled", plain_env, sac, True),
+            ("option policy, compiled", option_env, agent.policy, True),
+        ]
+    runs = {"raw dm_control": lambda: raw_dm_control(args.frames, args.num_envs)}
+    for label, make_env, policy, compiled in collected:
+        runs[label] = functools.partial(
+            collector_fps,
+            make_env,
+            policy,
+            args.frames,
+            args.frames_per_batch,
+            compiled,
+            label if compiled else None,
         )
-        runs["option policy, compiled"] = lambda: collector_fps(
-            option_env, agent.policy, args.frames, args.frames_per_batch, True,
-            "option policy, compiled",
-        )  # fmt: skip
     best = dict.fromkeys(runs, 0.0)
     per_repetition = []  # runs within one repetition are measured under the same load
     with torch.no_grad():
@@ -257,11 +238,14 @@ def main() -> None:
     for name, fps in best.items():
         print(f"  {name:<30s} {fps:9.0f} frames/s")
     option = best["option policy"]
-    pair_ratios = [r["option policy"] / r["SAC actor, plain env"] for r in per_repetition]
+    pair_ratios = round_ratios(
+        [r["option policy"] for r in per_repetition],
+        [r["SAC actor, plain env"] for r in per_repetition],
+    )
     print(f"  option / SAC (plain env)  {option / best['SAC actor, plain env']:.2f}x")
     print(f"  option / SAC (option env) {option / best['SAC actor, option env']:.2f}x")
     print(
-        f"  option / SAC per repetition {', '.join(f'{r:.2f}' for r in pair_ratios)}  "
+        f"  option / SAC per repetition {format_ratios(pair_ratios)}  "
         f"(median {float(np.median(pair_ratios)):.2f}x)"
     )
     if args.compile:
@@ -274,10 +258,12 @@ def main() -> None:
         )
     for name in best:
         if name.startswith("option policy, "):
-            per_rep = [r[name] / r["option policy"] for r in per_repetition]
+            per_rep = round_ratios(
+                [r[name] for r in per_repetition], [r["option policy"] for r in per_repetition]
+            )
             print(
                 f"  {name} / option policy  {best[name] / option:.2f}x   (per repetition "
-                f"{', '.join(f'{r:.2f}' for r in per_rep)}; CPU us per frame "
+                f"{format_ratios(per_rep)}; CPU us per frame "
                 f"{1e6 / best[name] - 1e6 / option:+.0f})"
             )
     print(f"  option / raw dm_control   {option / best['raw dm_control']:.2f}x")

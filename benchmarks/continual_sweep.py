@@ -16,7 +16,6 @@ Two jobs with one torch thread each use both cores of a 2-core machine.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 import shutil
@@ -26,7 +25,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _common import ROOT, make_parser
+
 RECIPE = ROOT / "recipes" / "continual_soc.py"
 DEFAULT_METHODS = ["sac", "sac+perfect_memory", "sac+reservoir", "sac_mer", "soc", "soc_moe",
                    "soc_moe_mer"]  # fmt: skip
@@ -78,7 +78,7 @@ def run_one(sequence: str, method: str, seed: int, extra: list[str], runs: Path,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__, threads=False)
     parser.add_argument("--sequence", required=True, help="a recipes/config/sequence name")
     parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])

@@ -26,7 +26,6 @@ Run: ``python benchmarks/env_overhead.py [--quick] [--steps N] [--repeats R]``.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import statistics
@@ -34,7 +33,7 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
+from _common import make_parser, round_ratios, seconds_per_call, set_threads  # noqa: E402
 from torchrl.envs import Compose, DMControlEnv, TransformedEnv  # noqa: E402
 
 from torchrl_options.envs import (  # noqa: E402
@@ -70,21 +69,21 @@ def _time_rollout(env, steps: int) -> float:
     policy = _constant_policy(env)
     # CPU time of this process: on a shared 2-core machine, wall time mostly measures
     # how long the scheduler gave the core to someone else.
-    start = time.process_time()
-    env.rollout(steps, policy, break_when_any_done=False)
-    return (time.process_time() - start) / steps
+    rollout = seconds_per_call(
+        lambda: env.rollout(steps, policy, break_when_any_done=False), clock=time.process_time
+    )
+    return rollout / steps
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__, quick="short run (600 steps, 3 repeats)", threads=False)
     parser.add_argument("--steps", type=int, default=3000, help="steps per timed rollout")
     parser.add_argument("--repeats", type=int, default=9, help="interleaved repeats")
-    parser.add_argument("--quick", action="store_true", help="short run (600 steps, 3 repeats)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     if args.quick:
         args.steps, args.repeats = 600, 3
-    torch.set_num_threads(1)
+    set_threads(1, seed=None)
 
     bare = DMControlEnv("cartpole", "balance")
     no_op = TransformedEnv(DMControlEnv("cartpole", "balance"), Compose())
@@ -121,15 +120,13 @@ def main() -> None:
         f"{'ratio(min)':>11} {'ratio(median)':>14} {'vs TransformedEnv()':>20}"
     )
     for name, (reference, env, wrapper) in variants.items():
-        ratios, ref_times, env_times, wrap_times = [], [], [], []
+        ref_times, env_times, wrap_times = [], [], []
         for _ in range(args.repeats):
-            t_ref = _time_rollout(reference, args.steps)
-            t_env = _time_rollout(env, args.steps)
+            ref_times.append(_time_rollout(reference, args.steps))
+            env_times.append(_time_rollout(env, args.steps))
             if wrapper is not None:
                 wrap_times.append(_time_rollout(wrapper, args.steps))
-            ref_times.append(t_ref)
-            env_times.append(t_env)
-            ratios.append(t_env / t_ref)
+        ratios = round_ratios(env_times, ref_times)
         vs_wrapper = f"{min(env_times) / min(wrap_times):20.3f}" if wrap_times else f"{'':>20}"
         logger.info(
             f"{name:<17} {1e6 * min(ref_times):12.1f} {1e6 * min(env_times):12.1f} "

@@ -11,16 +11,18 @@ double backward. All timings are taken side by side in one process and printed a
 
 from __future__ import annotations
 
-import argparse
-import time
 import warnings
 
 import torch
-from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
-from torch import nn
+from _common import (
+    make_parser,
+    sac_actor,
+    sac_qvalue,
+    seconds_per_call,
+    set_threads,
+    transition_batch,
+)
 from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss
 
 from torchrl_options.data import ReservoirWriter
@@ -33,63 +35,25 @@ OBS, ACT = 5, 1  # cartpole-balance sizes
 
 def make_loss(width: int) -> SACLoss:
     spec = Bounded(-1.0, 1.0, (ACT,))
-    actor = ProbabilisticActor(
-        TensorDictModule(
-            nn.Sequential(MLP(OBS, 2 * ACT, num_cells=[width, width]), NormalParamExtractor()),
-            ["observation"],
-            ["loc", "scale"],
-        ),
-        in_keys=["loc", "scale"],
-        spec=spec,
-        distribution_class=TanhNormal,
-        return_log_prob=True,
-    )
-    qvalue = ValueOperator(MLP(OBS + ACT, 1, num_cells=[width, width]), ["observation", "action"])
+    actor = sac_actor(OBS, spec, num_cells=width, depth=2)
+    qvalue = sac_qvalue(OBS, ACT, num_cells=width, depth=2)
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=spec)
     loss.make_value_estimator(gamma=0.99)
     return loss
 
 
-def make_batch(n: int) -> TensorDict:
-    return TensorDict(
-        {
-            "observation": torch.randn(n, OBS),
-            "action": torch.rand(n, ACT) * 2 - 1,
-            "next": {
-                "observation": torch.randn(n, OBS),
-                "reward": torch.randn(n, 1),
-                "done": torch.zeros(n, 1, dtype=torch.bool),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
-            },
-        },
-        [n],
-    )
-
-
-def time_per_call(fn, iters: int, warmup: int) -> float:
-    for _ in range(warmup):
-        fn()
-    start = time.perf_counter()
-    for _ in range(iters):
-        fn()
-    return (time.perf_counter() - start) / iters
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__, quick="few iterations")
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--buffer", type=int, default=10_000)
-    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--quick", action="store_true", help="few iterations")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+    set_threads(args.threads)
     iters, warmup = (5, 1) if args.quick else (args.iters, 3)
 
-    batch = make_batch(args.batch)
+    batch = transition_batch(args.batch, OBS, ACT)
     plain_loss = make_loss(args.width)
     optimizer = torch.optim.Adam(plain_loss.parameters(), lr=3e-4)
 
@@ -115,7 +79,7 @@ def main() -> None:
             writer=ReservoirWriter(seed=0),
             sampler=RandomSampler(),
         )
-        rb.extend(make_batch(args.buffer))
+        rb.extend(transition_batch(args.buffer, OBS, ACT))
         mer = MetaExperienceReplay(
             loss,
             rb,
@@ -135,7 +99,7 @@ def main() -> None:
     best = dict.fromkeys(updates, float("inf"))
     for _ in range(args.rounds):
         for name, (fn, _) in updates.items():
-            best[name] = min(best[name], time_per_call(fn, iters, warmup))
+            best[name] = min(best[name], seconds_per_call(fn, iters, warmup=warmup))
     plain = best["plain (Adam, 1 step)"]
     print(f"SACLoss width {args.width}x2, batch {args.batch}, threads {args.threads}")
     print(f"{'update':44s} {'ms/batch':>9s} {'x plain':>8s} {'x plain/(s*k)':>14s}")

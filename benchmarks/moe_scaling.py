@@ -18,11 +18,10 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import time
 import warnings
 
 import torch
+from _common import make_parser, seconds_per_call, set_threads
 
 from torchrl_options.modules import MixtureOfExperts
 
@@ -38,19 +37,12 @@ def time_fwd_bwd(moe: MixtureOfExperts, x: torch.Tensor, repeats: int, warmup: i
 
     for _ in range(warmup):
         step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    times.sort()
-    return times[len(times) // 2]
+    times = sorted(seconds_per_call(step) for _ in range(repeats))
+    return times[len(times) // 2]  # the upper median of an even count
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = make_parser(__doc__, quick="7 repeats", full_doc=True)
     parser.add_argument("--experts", type=int, nargs="+", default=[8, 64, 512, 4096])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--width", type=int, default=64)
@@ -59,14 +51,11 @@ def main() -> None:
     parser.add_argument(
         "--dense-max", type=int, default=512, help="largest K for the dense mixture"
     )
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     if args.quick:
         args.repeats = 7
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     warnings.filterwarnings("ignore")
-    torch.manual_seed(0)
     x = torch.randn(args.batch, args.width)
     width = args.width
     rows = []

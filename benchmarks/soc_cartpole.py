@@ -18,7 +18,6 @@ live ``eps`` the loss reads.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 import warnings
@@ -26,13 +25,11 @@ import warnings
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
-from tensordict.nn import NormalParamExtractor, TensorDictModule  # noqa: E402
-from torch import nn  # noqa: E402
+from _common import make_parser, sac_actor, sac_qvalue, set_threads  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.data import LazyTensorStorage, ReplayBuffer  # noqa: E402
 from torchrl.envs import CatTensors, Compose, DMControlEnv, DoubleToFloat, RewardSum, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator  # noqa: E402
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
 from torchrl_options.modules import (  # noqa: E402
@@ -71,18 +68,8 @@ def make_soc_env(seed: int, num_options: int = 2) -> TransformedEnv:
 def build_sac(seed: int, width: int):
     env = make_sac_env(seed)
     n_obs, spec = env.observation_spec["observation"].shape[-1], env.action_spec
-    actor = ProbabilisticActor(
-        TensorDictModule(
-            nn.Sequential(MLP(in_features=n_obs, out_features=2 * spec.shape[-1], depth=2, num_cells=width), NormalParamExtractor()),
-            ["observation"], ["loc", "scale"],
-        ),
-        in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal, return_log_prob=True,
-        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-    )  # fmt: skip
-    qvalue = ValueOperator(
-        MLP(in_features=n_obs + spec.shape[-1], out_features=1, depth=2, num_cells=width),
-        ["observation", "action"],
-    )
+    actor = sac_actor(n_obs, spec, num_cells=width, depth=2, spec_bounds=True)
+    qvalue = sac_qvalue(n_obs, spec.shape[-1], num_cells=width, depth=2)
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
     loss.make_value_estimator(gamma=0.99)
     return env, actor, loss, lambda frames: None, make_sac_env(seed + 1000)
@@ -165,7 +152,7 @@ def train(name: str, builder, args) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__, quick="3k frames, 1 eval episode")
     parser.add_argument("--agents", nargs="+", default=["soc", "sac"], choices=["soc", "sac"])
     parser.add_argument("--frames", type=int, default=30_000)
     parser.add_argument("--frames-per-batch", type=int, default=250)
@@ -178,8 +165,6 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=2)
     parser.add_argument("--final-episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--quick", action="store_true", help="3k frames, 1 eval episode")
     args = parser.parse_args()
     if args.quick:
         args.frames, args.warmup, args.eval_every, args.eval_episodes, args.final_episodes = (
@@ -189,7 +174,7 @@ def main() -> None:
             1,
             1,
         )
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads, seed=None)  # each agent is seeded by train()
     builders = {"soc": ("SOC", build_soc), "sac": ("SAC", build_sac)}
     results = {builders[a][0]: train(*builders[a], args) for a in args.agents}
     print(

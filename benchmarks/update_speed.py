@@ -14,17 +14,25 @@ per-round ratios (DESIGN.md §6). With ``--compile`` every variant also runs com
 
 from __future__ import annotations
 
-import argparse
 import statistics
-import time
 import warnings
 
 import torch
+from _common import (
+    format_ratios,
+    make_parser,
+    round_ratios,
+    sac_actor,
+    sac_qvalue,
+    seconds_per_call,
+    set_threads,
+    transition_batch,
+)
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_options.modules import make_modular_option_heads
@@ -57,19 +65,8 @@ class DenseOptionActorNet(nn.Module):
 
 
 def make_sac(n_obs: int, n_act: int, width: int, depth: int) -> SACLoss:
-    spec = Bounded(-1.0, 1.0, (n_act,))
-    actor_net = nn.Sequential(
-        MLP(in_features=n_obs, out_features=2 * n_act, depth=depth, num_cells=width),
-        NormalParamExtractor(),
-    )
-    actor = ProbabilisticActor(
-        TensorDictModule(actor_net, ["observation"], ["loc", "scale"]),
-        in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal, return_log_prob=True,
-    )  # fmt: skip
-    qvalue = ValueOperator(
-        MLP(in_features=n_obs + n_act, out_features=1, depth=depth, num_cells=width),
-        ["observation", "action"],
-    )
+    actor = sac_actor(n_obs, Bounded(-1.0, 1.0, (n_act,)), num_cells=width, depth=depth)
+    qvalue = sac_qvalue(n_obs, n_act, num_cells=width, depth=depth)
     return SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
 
 
@@ -94,23 +91,6 @@ def make_soc(
         make_termination_head(n_obs, n_opt, **heads),
         num_options=n_opt,
         epsilon=0.1,
-    )
-
-
-def make_batch(batch: int, n_obs: int, n_act: int, n_opt: int) -> TensorDict:
-    return TensorDict(
-        {
-            "observation": torch.randn(batch, n_obs),
-            "option": torch.randint(n_opt, (batch,)),
-            "action": torch.rand(batch, n_act) * 2 - 1,
-            "next": {
-                "observation": torch.randn(batch, n_obs),
-                "reward": torch.randn(batch, 1),
-                "done": torch.zeros(batch, 1, dtype=torch.bool),
-                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
-            },
-        },
-        [batch],
     )
 
 
@@ -161,22 +141,18 @@ class Runner:
             self.step_fn = UpdateStep(loss, optim, updater, max_grad_norm=10.0, compile=compile)
         self.compile_seconds = 0.0
 
+    def _update(self) -> None:
+        self.step_fn(self.batch.clone(False))
+
     def warmup(self, calls: int) -> None:
-        start = time.perf_counter()
-        for _ in range(calls):
-            self.step_fn(self.batch.clone(False))
-        self.compile_seconds = time.perf_counter() - start
+        self.compile_seconds = seconds_per_call(self._update, calls) * calls
 
     def rate(self, updates: int) -> float:
-        start = time.perf_counter()
-        for _ in range(updates):
-            self.step_fn(self.batch.clone(False))
-        return updates / (time.perf_counter() - start)
+        return 1.0 / seconds_per_call(self._update, updates)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="3 rounds x 20 updates")
+    parser = make_parser(__doc__, quick="3 rounds x 20 updates")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--updates", type=int, default=100, help="updates per round")
     parser.add_argument("--batch", type=int, default=256)
@@ -185,7 +161,6 @@ def main() -> None:
     parser.add_argument("--obs", type=int, default=5, help="observation width (cartpole: 5)")
     parser.add_argument("--act", type=int, default=1)
     parser.add_argument("--options", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--compile", action="store_true", help="also run each variant compiled (UpdateStep / MER)"
@@ -194,12 +169,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.updates = 3, 20
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+    set_threads(args.threads)
     device = torch.device(args.device)
     n_obs, n_act, n_opt, w, d = args.obs, args.act, args.options, args.width, args.depth
-    batch1 = make_batch(args.batch, n_obs, n_act, 1).to(device)
-    batch_n = make_batch(args.batch, n_obs, n_act, n_opt).to(device)
+    batch1 = transition_batch(args.batch, n_obs, n_act, 1).to(device)
+    batch_n = transition_batch(args.batch, n_obs, n_act, n_opt).to(device)
     builders = {
         "SAC": (lambda: make_sac(n_obs, n_act, w, d), batch1, False),
         "SAC+MER": (lambda: make_sac(n_obs, n_act, w, d), batch1, True),
@@ -242,9 +216,8 @@ def main() -> None:
 
     # Ratios per round (variants measured back to back), then the median: robust to load drift.
     def ratio(a: str, b: str) -> str:
-        ratios = [x / y for x, y in zip(rates[a], rates[b])]
-        per_round = ", ".join(f"{r:.2f}" for r in ratios)
-        return f"{statistics.median(ratios):.2f} (per round: {per_round})"
+        ratios = round_ratios(rates[a], rates[b])
+        return f"{statistics.median(ratios):.2f} (per round: {format_ratios(ratios)})"
 
     base = "SAC compiled" if "SAC compiled" in rates else "SAC"
     for name in rates:

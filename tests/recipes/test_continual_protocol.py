@@ -229,12 +229,13 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
         "sac+reset_optimizer+reset_alpha",
     ],
 )
-def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
+def test_sweep_method_labels_round_trip_through_the_recipe(utils, label, monkeypatch):
     """benchmarks/continual_sweep.py's run folder names are the ``method`` results.json gives."""
     import importlib.util
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[2] / "benchmarks" / "continual_sweep.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # as running the script does: its _common
     spec = importlib.util.spec_from_file_location("continual_sweep", path)
     sweep = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sweep)
