@@ -52,7 +52,6 @@ import hydra
 import numpy as np
 import torch
 import tqdm
-from continual_soc_io import continual_results, plot_expert_usage
 from continual_soc_schema import (
     ConfigError,
     composition_error_message,
@@ -104,6 +103,8 @@ from torchrl_options.envs import (
 )
 from torchrl_options.evaluation import (
     ContinualDiagnostics,
+    continual_results,
+    plot_expert_usage,
     plot_learning_curves,
     plot_performance_matrix,
 )

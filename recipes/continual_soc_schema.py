@@ -49,7 +49,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from continual_soc_io import load_reference_curves
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import (
     ConfigAttributeError,
@@ -59,6 +58,7 @@ from omegaconf.errors import (
 )
 
 from torchrl_options.envs import parse_mode
+from torchrl_options.evaluation import load_reference_curves
 
 logger = logging.getLogger(__name__)
 

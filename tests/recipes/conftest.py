@@ -37,9 +37,3 @@ def utils():
 def schema():
     """The recipe's config schema and its checks (``validate_config``), ``continual_soc_schema``."""
     yield from _from_recipes("continual_soc_schema")
-
-
-@pytest.fixture(scope="module")
-def io():
-    """The recipe's continual results and expert-usage plot, ``continual_soc_io``."""
-    yield from _from_recipes("continual_soc_io")
