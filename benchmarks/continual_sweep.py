@@ -35,6 +35,7 @@ SUFFIXES = {
     "perfect_memory": "continual.replay=perfect_memory",
     "reservoir": "continual.replay=reservoir",
     "oracle": "env.observable_mode=true",
+    "context": "env.transition_context=true",
     "reset_optimizer": "continual.reset_optimizer=true",
     "reset_alpha": "continual.reset_alpha=true",
 }

@@ -125,6 +125,7 @@ class EnvConfig:
     frame_skip: int = key(POSITIVE)
     max_episode_steps: int = key(POSITIVE)
     observable_mode: bool = key()
+    transition_context: bool = key()
 
 
 @dataclass

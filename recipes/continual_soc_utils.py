@@ -97,7 +97,7 @@ def stream_frames(cfg: DictConfig) -> int:
 def method_label(cfg: DictConfig) -> str:
     """The name a comparison gives this run's method: the algo, then what differs from the
     algo's default protocol, e.g. ``sac``, ``sac+perfect_memory``, ``sac+reservoir``,
-    ``sac+oracle`` (observable mode), ``soc_moe_mer+modular``, ``sac+reset_optimizer``."""
+    ``sac+oracle`` (observable mode), ``sac_mer+context`` (transition context), ``soc_moe_mer+modular``, ``sac+reset_optimizer``."""
     parts = [str(cfg.algo)]
     if bool(cfg.modular):
         parts.append("modular")
@@ -105,6 +105,8 @@ def method_label(cfg: DictConfig) -> str:
         parts.append(replay_kind(cfg))
     if bool(cfg.env.observable_mode):
         parts.append("oracle")
+    if bool(cfg.env.transition_context):
+        parts.append("context")
     for key in ("reset_optimizer", "reset_alpha"):
         if bool(cfg.continual[key]):
             parts.append(key)
@@ -331,6 +333,7 @@ def make_env(
         modes,
         schedule=stages,
         observable_mode=bool(cfg.env.observable_mode),
+        transition_context=bool(cfg.env.transition_context),
         max_episode_steps=int(cfg.env.max_episode_steps),
         frame_skip=int(cfg.env.frame_skip),
         seed=seed,

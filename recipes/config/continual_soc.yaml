@@ -24,6 +24,7 @@ env:
   frame_skip: 4          # action repeat
   max_episode_steps: 250 # agent steps (1000 physics steps / frame_skip)
   observable_mode: false # oracle baseline: append the mode one-hot to the observation
+  transition_context: false # append the previous observation, action and reward (infer the mode)
 
 model:
   hidden: 128            # width of the dense layers of actors and critics (and of MoE experts)

@@ -23,8 +23,10 @@ from torchrl_options.envs.runtime_state import (
 )
 from torchrl_options.envs.schedule import ContinualSchedule
 from torchrl_options.envs.task_switch import TaskSwitch
+from torchrl_options.envs.transition_context import TransitionContext
 
 __all__ = [
+    "TransitionContext",
     "MODE_ONE_HOT_KEY",
     "REWARD_MODES",
     "ContinualSchedule",

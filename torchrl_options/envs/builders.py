@@ -31,6 +31,7 @@ from torchrl_options._specs import check_positive_int
 from torchrl_options.envs.hidden_mode_transform import MODE_ONE_HOT_KEY, HiddenModeTransform
 from torchrl_options.envs.modes import Mode, available_tasks, parse_modes
 from torchrl_options.envs.schedule import ContinualSchedule
+from torchrl_options.envs.transition_context import TransitionContext
 
 __all__ = ["make_hidden_mode_env", "make_dm_control_env", "check_time_limit"]
 
@@ -63,15 +64,21 @@ def _batch(create_env: Any, num_workers: int, serial: bool) -> EnvBase:
 
 
 def _standard_transforms(
-    obs_keys: Sequence[str], observation_key: str, max_episode_steps: int | None
+    obs_keys: Sequence[str],
+    observation_key: str,
+    max_episode_steps: int | None,
+    transition_context: bool = False,
 ) -> list[Transform]:
     # obs_keys: dm_control keys sorted (TorchRL's CatTensors default order), the oracle one-hot last.
-    return [
+    transforms = [
         CatTensors(in_keys=list(obs_keys), out_key=observation_key, del_keys=True, sort=False),
         DoubleToFloat(),
         InitTracker(),
         StepCounter(max_steps=max_episode_steps),
     ]
+    if transition_context:
+        transforms.append(TransitionContext(observation_key))
+    return transforms
 
 
 def _dm_control_keys(env: EnvBase) -> list[str]:
@@ -109,6 +116,7 @@ def make_hidden_mode_env(
     step_switch_prob: float = 0.0,
     schedule: ContinualSchedule | Sequence[tuple[str | int, int]] | None = None,
     observable_mode: bool = False,
+    transition_context: bool = False,
     max_episode_steps: int | None = None,
     frame_skip: int = 1,
     time_limit: float | None = None,
@@ -134,6 +142,9 @@ def make_hidden_mode_env(
     Keyword Args:
         transition_matrix, prior, switch_at_reset, step_switch_prob, observable_mode,
             mode_key: see :class:`~torchrl_options.envs.HiddenModeTransform`.
+        transition_context (bool): append the previous observation, action and reward to
+            the observation (:class:`~torchrl_options.envs.TransitionContext`), from which
+            a feed-forward policy can infer the hidden mode. Defaults to ``False``.
         schedule (ContinualSchedule or list of (mode, frames), optional): continual stages,
             in frames *of the returned env* (all workers together): with ``num_workers=n``
             each worker gets ``frames / n`` per stage (must divide exactly).
@@ -184,7 +195,11 @@ def make_hidden_mode_env(
     create_env = functools.partial(
         _hidden_mode_worker, modes, transform_kwargs, frame_skip, time_limit, device
     )
-    standard = {"observation_key": observation_key, "max_episode_steps": max_episode_steps}
+    standard = {
+        "observation_key": observation_key,
+        "max_episode_steps": max_episode_steps,
+        "transition_context": transition_context,
+    }
     if num_workers == 1:
         env = create_env(standard=standard)
     else:
