@@ -227,6 +227,8 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
         "soc_moe_mer",
         "soc_moe_mer+modular",
         "sac+reset_optimizer+reset_alpha",
+        "sac_mer+context",
+        "soc_moe_mer+context",
     ],
 )
 def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
@@ -242,3 +244,23 @@ def test_sweep_method_labels_round_trip_through_the_recipe(utils, label):
     cfg = _compose(sweep.method_overrides(label))
     build.validate_config(cfg)
     assert build.method_label(cfg) == label
+
+
+def test_transition_context_reaches_the_replay_and_the_method_label(recipe, utils, tmp_path):
+    """``env.transition_context=true`` (issue 14 §4): every replayed observation carries the
+    previous observation, action and reward (cartpole: 5 + 5 + 1 + 1 features), the learner
+    trains on them end to end, and the run is labelled ``+context``."""
+    cfg, run_dir, results = _run(
+        recipe,
+        tmp_path,
+        ["algo=soc_moe_mer", "env.transition_context=true"],
+    )
+    build, _ = utils
+    buffer = build.make_replay_buffer(cfg)
+    build.load_replay_buffer_state(buffer, load_checkpoint(run_dir / "checkpoint.pt")["buffer"])
+    replayed = buffer[: len(buffer)]
+    assert replayed["observation"].shape[-1] == 12
+    # the carried previous observation is the step's own observation one step earlier
+    assert torch.equal(replayed["next", "observation"][..., 5:10], replayed["observation"][..., :5])
+    assert results["method"] == "soc_moe_mer+context"
+    assert math.isfinite(results["metrics"]["average_performance"])
