@@ -189,3 +189,31 @@ def test_compiled_training_run_learns_as_the_eager_one_does():
         assert abs(out["option_value_mean"].item() - 2.0) < 0.15
     for key in ("intra_option_value_mean", "option_value_mean", "loss_intra_qvalue"):
         torch.testing.assert_close(compiled_out[key], eager[key], rtol=1e-3, atol=1e-3)
+
+
+def _lazy_sac() -> SACLoss:
+    loss = _sac(width=8)
+    loss._value_estimator = None  # as built by users who never call make_value_estimator
+    return loss
+
+
+def test_compiled_step_builds_the_lazy_value_estimator_at_construction():
+    # LossModule builds its value estimator on first use and registers it as a submodule;
+    # built inside the compiled step, it broke the `len(loss._modules)` guard and every graph
+    # compiled twice (measured: warm-up 195 s -> 105-129 s for soc_moe, benchmarks/update_speed.py).
+    loss = _lazy_sac()
+    UpdateStep(loss, torch.optim.Adam(loss.parameters()), compile={"backend": "eager"})
+    assert isinstance(loss._value_estimator, torch.nn.Module)
+    eager = _lazy_sac()
+    UpdateStep(eager, torch.optim.Adam(eager.parameters()))
+    assert eager._value_estimator is None  # eager: left to TorchRL's first call
+
+
+def test_compiled_mer_builds_the_lazy_value_estimator_at_construction():
+    loss = _lazy_sac()
+    memory = TensorDictReplayBuffer(storage=LazyTensorStorage(32), sampler=RandomSampler())
+    MetaExperienceReplay(loss, memory, inner_lr=1e-2, compile={"backend": "eager"})
+    assert loss._value_estimator is not None
+    eager = _lazy_sac()
+    MetaExperienceReplay(eager, memory, inner_lr=1e-2)
+    assert eager._value_estimator is None  # eager: left to TorchRL's first call

@@ -23,6 +23,17 @@ logger = logging.getLogger(__name__)
 __all__ = ["UpdateStep", "compile_kwargs"]
 
 
+def build_lazy_state(loss_module: nn.Module) -> None:
+    """Build what a TorchRL ``LossModule`` creates on its first call, before it is compiled.
+
+    ``LossModule.value_estimator`` is made on first access and registered as a submodule:
+    built inside a compiled function, it changes ``len(loss._modules)``, a guard of the first
+    graph, and the whole step compiles a second time (about a third of the warm-up on a CPU).
+    """
+    if getattr(loss_module, "_value_estimator", True) is None:
+        loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
+
+
 def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
     """``torch.compile`` keyword arguments from a ``compile`` switch, or ``None`` when off.
 
@@ -127,6 +138,7 @@ class UpdateStep:
         self._step = self._eager_step
         kwargs = compile_kwargs(compile, compile_mode)
         if kwargs is not None:
+            build_lazy_state(loss_module)
             self._step = torch.compile(self._eager_step, **kwargs)
         if cudagraphs:
             device = self.params[0].device if self.params else torch.device("cpu")
