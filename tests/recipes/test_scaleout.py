@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +30,12 @@ def _mode_per_batch(run_dir: Path) -> list[float]:
     return [float(line.split(",")[1]) for line in lines.split()]
 
 
-def test_ray_backend_two_workers(recipe, tmp_path):
+def test_ray_backend_two_workers(recipe, tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
+    # TorchRL waits a hard-coded 60 s for the workers to join the weight-sync process group;
+    # on a loaded 2-core machine two Ray workers importing torch, torchrl and dm_control took
+    # longer (a CI run beside two training runs, 2026-12-17). The master waits in this process.
+    monkeypatch.setattr("torchrl.weight_update._ray._DIST_TIMEOUT", timedelta(seconds=300))
     run_dir = tmp_path / "run"
     overrides = ["algo=soc", f"run_dir={run_dir}", *TINY, "logger.backend=csv"]
     cfg = _compose([*overrides, "collector.backend=ray", "collector.num_workers=2"])
