@@ -17,7 +17,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate
 
 from tests.objectives.soc_nets import make_batch, make_loss
 from torchrl_options.objectives import MetaExperienceReplay, UpdateStep, compile_kwargs
@@ -207,6 +207,20 @@ def test_compiled_step_builds_the_lazy_value_estimator_at_construction():
     eager = _lazy_sac()
     UpdateStep(eager, torch.optim.Adam(eager.parameters()))
     assert eager._value_estimator is None  # eager: left to TorchRL's first call
+
+
+def test_compiled_step_accepts_a_loss_module_without_a_value_estimator():
+    class NoBootstrapLoss(LossModule):  # no default_value_estimator: nothing to build
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Linear(3, 1)
+
+        def forward(self, td):
+            return TensorDict({"loss_mse": self.net(td["observation"]).pow(2).mean()})
+
+    loss = NoBootstrapLoss()
+    UpdateStep(loss, torch.optim.SGD(loss.parameters(), lr=0.1), compile={"backend": "eager"})
+    assert loss._value_estimator is None
 
 
 def test_compiled_mer_builds_the_lazy_value_estimator_at_construction():

@@ -29,8 +29,11 @@ def build_lazy_state(loss_module: nn.Module) -> None:
     ``LossModule.value_estimator`` is made on first access and registered as a submodule:
     built inside a compiled function, it changes ``len(loss._modules)``, a guard of the first
     graph, and the whole step compiles a second time (about a third of the warm-up on a CPU).
+    A loss without a default estimator (``default_value_estimator = None``, e.g. a custom
+    ``LossModule`` that never bootstraps) is left alone: building one would raise.
     """
-    if getattr(loss_module, "_value_estimator", True) is None:
+    lazy = getattr(loss_module, "_value_estimator", True) is None
+    if lazy and getattr(loss_module, "default_value_estimator", None) is not None:
         loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
 
 
