@@ -24,7 +24,7 @@ from torchrl_options.objectives._mer_utils import (
     flat_dot,
     global_norm,
 )
-from torchrl_options.objectives.update_step import build_lazy_state, compile_kwargs
+from torchrl_options.objectives.update_step import compile_loss_function
 
 logger = logging.getLogger(__name__)
 
@@ -204,10 +204,7 @@ class MetaExperienceReplay:
         self.loss_module = loss_module
         # The loss forward (and, through AOTAutograd, its backward) is what costs: compile it;
         # the SGD and Reptile steps are foreach ops already.
-        kwargs = compile_kwargs(compile, compile_mode)
-        if kwargs is not None:
-            build_lazy_state(loss_module)
-        self._loss_call = loss_module if kwargs is None else torch.compile(loss_module, **kwargs)
+        self._loss_call = compile_loss_function(loss_module, loss_module, compile, compile_mode)
         in_keys = getattr(loss_module, "in_keys", None)
         self._loss_in_keys = list(in_keys) if isinstance(in_keys, (list, tuple)) else None
         self.replay_buffer = replay_buffer

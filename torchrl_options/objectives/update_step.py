@@ -9,6 +9,7 @@ captured in CUDA graphs by tensordict's ``CudaGraphModule`` on a GPU.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -23,18 +24,26 @@ logger = logging.getLogger(__name__)
 __all__ = ["UpdateStep", "compile_kwargs"]
 
 
-def build_lazy_state(loss_module: nn.Module) -> None:
-    """Build what a TorchRL ``LossModule`` creates on its first call, before it is compiled.
+def compile_loss_function(
+    fn: Callable, loss_module: nn.Module, compile: bool | dict[str, Any], mode: str | None = None
+) -> Callable:
+    """``fn`` compiled as ``compile`` / ``mode`` ask (see :func:`compile_kwargs`), or ``fn``.
 
+    ``fn`` runs ``loss_module`` (the loss itself, or a step that calls it). Before compiling,
+    what a TorchRL ``LossModule`` creates on its first call is built:
     ``LossModule.value_estimator`` is made on first access and registered as a submodule:
     built inside a compiled function, it changes ``len(loss._modules)``, a guard of the first
     graph, and the whole step compiles a second time (about a third of the warm-up on a CPU).
     A loss without a default estimator (``default_value_estimator = None``, e.g. a custom
     ``LossModule`` that never bootstraps) is left alone: building one would raise.
     """
+    kwargs = compile_kwargs(compile, mode)
+    if kwargs is None:
+        return fn
     lazy = getattr(loss_module, "_value_estimator", True) is None
     if lazy and getattr(loss_module, "default_value_estimator", None) is not None:
         loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
+    return torch.compile(fn, **kwargs)
 
 
 def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
@@ -138,11 +147,7 @@ class UpdateStep:
         self.params = [p for group in optimizer.param_groups for p in group["params"]]
         self.num_skipped = 0  # updates not applied: non-finite loss or gradient
         self.consecutive_skipped = 0
-        self._step = self._eager_step
-        kwargs = compile_kwargs(compile, compile_mode)
-        if kwargs is not None:
-            build_lazy_state(loss_module)
-            self._step = torch.compile(self._eager_step, **kwargs)
+        self._step = compile_loss_function(self._eager_step, loss_module, compile, compile_mode)
         if cudagraphs:
             device = self.params[0].device if self.params else torch.device("cpu")
             if device.type != "cuda":
