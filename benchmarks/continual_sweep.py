@@ -10,7 +10,7 @@ the comparison can be regenerated with one command::
 
 A method is named as the recipe names it in ``results.json`` (``method``): an algo, then
 ``+``-joined protocol changes: ``modular``, ``perfect_memory``, ``reservoir``, ``oracle``
-(observable mode), ``reset_optimizer``, ``reset_alpha`` — e.g. ``sac+perfect_memory``.
+(observable mode), ``reset_optimizer``, ``reset_alpha``, ``reset_exploration`` — e.g. ``sac+perfect_memory``.
 Two jobs with one torch thread each use both cores of a 2-core machine.
 """
 
@@ -38,6 +38,7 @@ SUFFIXES = {
     "context": "env.transition_context=true",
     "reset_optimizer": "continual.reset_optimizer=true",
     "reset_alpha": "continual.reset_alpha=true",
+    "reset_exploration": "continual.reset_exploration=true",
 }
 
 

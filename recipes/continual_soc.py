@@ -237,6 +237,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             with torch.no_grad():
                 agent.loss.log_alpha.fill_(math.log(float(cfg.loss.alpha_init)))
             done.append("alpha reset")
+        if cfg.continual.reset_exploration:
+            agent.selector.reset_eps()  # the schema allows it for option algos only
+            done.append("option epsilon reset")
         log.info("task change to %s: %s", tasks[next_task], ", ".join(done) or "nothing reset")
 
     if state["frames"] == 0 and state["initial"] is None:
@@ -420,6 +423,7 @@ def finish(
                 "memory_fraction": memory / stream_frames(cfg),
                 "reset_optimizer": bool(cfg.continual.reset_optimizer),
                 "reset_alpha": bool(cfg.continual.reset_alpha),
+                "reset_exploration": bool(cfg.continual.reset_exploration),
             },
             "seed": int(cfg.seed),
             "tasks": tasks,

@@ -210,6 +210,7 @@ class ContinualConfig:
     memory_size: int = key(POSITIVE)
     reset_optimizer: bool = key()
     reset_alpha: bool = key()
+    reset_exploration: bool = key()
 
 
 @dataclass
@@ -578,6 +579,12 @@ def _check_continual(cfg: DictConfig) -> None:
         raise ConfigError(
             "continual.reset_optimizer=true clears the optimizer state that compile.cudagraphs=true "
             "captured; use one or the other"
+        )
+    if continual.reset_exploration and not is_option_algo(cfg.algo):
+        raise ConfigError(
+            f"continual.reset_exploration=true resets the epsilon of the option selector, which "
+            f"algo={cfg.algo} does not have: use it with soc, soc_moe or soc_moe_mer "
+            "(sac's exploration is its entropy: continual.reset_alpha)"
         )
     kind = replay_kind(cfg)
     if kind == "fine_tuning" and uses_mer(cfg.algo):

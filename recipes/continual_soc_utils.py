@@ -85,7 +85,7 @@ def method_label(cfg: DictConfig) -> str:
         parts.append("oracle")
     if bool(cfg.env.transition_context):
         parts.append("context")
-    for key in ("reset_optimizer", "reset_alpha"):
+    for key in ("reset_optimizer", "reset_alpha", "reset_exploration"):
         if bool(cfg.continual[key]):
             parts.append(key)
     return "+".join(parts)

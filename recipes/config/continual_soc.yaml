@@ -72,6 +72,7 @@ continual:               # what happens at a task change (README "Continual prot
   memory_size: 6000      # every bounded memory (MER's, the reservoir baseline): 25 % of 24 000
   reset_optimizer: false # fresh optimizer state (Adam moments) at each task change
   reset_alpha: false     # entropy coefficient back to loss.alpha_init at each task change
+  reset_exploration: false # option algos: the selector's epsilon back to exploration.eps_init
 
 compile:                 # torch.compile of the update step (TorchRL sota recipes' keys)
   compile: false         # plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss

@@ -86,6 +86,18 @@ def test_eps_annealing_matches_egreedy_module_schedule():
     assert selector.eps is eps  # the live buffer the loss reads
 
 
+def test_reset_eps_restarts_the_annealing_in_the_live_buffer():
+    selector = OptionSelector(3, eps_init=0.5, eps_end=0.05, annealing_num_steps=10)
+    selector.step(100)
+    assert float(selector.eps) == pytest.approx(0.05)
+    eps = selector.eps
+    selector.reset_eps()
+    assert selector.eps is eps and float(eps) == pytest.approx(0.5)  # the loss reads this buffer
+    selector.step(4)
+    assert float(selector.eps) == pytest.approx(0.5 - 4 * 0.045)  # the schedule from the start
+    assert selector.eps_init.item() == pytest.approx(0.5)  # the start itself is untouched
+
+
 def test_epsilon_greedy_probs_hand_computed():
     probs = epsilon_greedy_probs(torch.tensor([[1.0, 3.0, 2.0, 0.0], [5.0, 0.0, 0.0, 0.0]]), 0.2)
     expected = torch.tensor([[0.05, 0.85, 0.05, 0.05], [0.85, 0.05, 0.05, 0.05]])

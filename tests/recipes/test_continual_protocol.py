@@ -65,6 +65,7 @@ def test_reservoir_holds_a_bounded_sample_of_every_task(recipe, utils, tmp_path,
         "memory_fraction": 0.3,
         "reset_optimizer": False,
         "reset_alpha": False,
+        "reset_exploration": False,
     }
     # reservoir is sac_mer's own protocol (no suffix), the reservoir baseline for sac
     assert results["method"] == {"sac": "sac+reservoir", "sac_mer": "sac_mer"}[algo]
@@ -101,6 +102,34 @@ def test_task_change_resets_the_optimizer_and_alpha_when_asked(
     assert abs(log_alpha["reset"] - start) < abs(log_alpha["keep"] - start)
 
 
+def _selector_eps(run_dir) -> float:
+    policy = load_checkpoint(run_dir / "checkpoint.pt")["policy"]
+    (key,) = [k for k in policy if k.split(".")[-1] == "eps"]  # the live buffer, not eps_init
+    return float(policy[key])
+
+
+def test_task_change_resets_the_option_epsilon_when_asked(recipe, tmp_path):
+    """eps anneals 0.5 -> 0.05 over 150 frames: kept, it is at eps_end after the 200-frame stream;
+    reset at the task change (frame 100), it restarts from 0.5 and is 0.5 - 100 * 0.003 = 0.2."""
+    base = [
+        *TINY,
+        "algo=soc",
+        "logger.backend=none",
+        "exploration.eps_init=0.5",
+        "exploration.eps_end=0.05",
+        "exploration.annealing_num_steps=150",
+    ]
+    eps = {}
+    for name, keys in (("reset", ["continual.reset_exploration=true"]), ("keep", [])):
+        run_dir = tmp_path / name
+        results = recipe.train(_compose([*base, *keys, f"run_dir={run_dir}"]), run_dir)
+        eps[name] = _selector_eps(run_dir)
+        assert results["continual"]["reset_exploration"] is (name == "reset")
+        assert results["method"] == {"reset": "soc+reset_exploration", "keep": "soc"}[name]
+    assert eps["keep"] == pytest.approx(0.05)
+    assert eps["reset"] == pytest.approx(0.2)
+
+
 def test_optimizer_reset_clears_adam_state(utils):
     cfg = _compose([*TINY, "algo=sac"])
     from torchrl_options.envs import make_hidden_mode_env
@@ -132,6 +161,10 @@ def test_optimizer_reset_clears_adam_state(utils):
         ),
         (["continual.memory_size=0"], "continual.memory_size must be a positive integer"),
         (["continual.reset_alpha=maybe"], "continual.reset_alpha must be true or false"),
+        (
+            ["algo=sac", "continual.reset_exploration=true"],
+            "which algo=sac does not have: use it with soc, soc_moe or soc_moe_mer",
+        ),
     ],
 )
 def test_bad_protocol_keys_are_config_errors(schema, overrides, message):
@@ -224,6 +257,7 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
         "sac+reset_optimizer+reset_alpha",
         "sac_mer+context",
         "soc_moe_mer+context",
+        "soc_moe_mer+context+reset_exploration",
     ],
 )
 def test_sweep_method_labels_round_trip_through_the_recipe(utils, schema, label, monkeypatch):

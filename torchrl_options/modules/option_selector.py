@@ -100,6 +100,9 @@ class OptionSelector(EGreedyModule):
         >>> selector.step(5)
         >>> round(float(selector.eps), 3)
         0.55
+        >>> selector.reset_eps()
+        >>> float(selector.eps)
+        1.0
     """
 
     def __init__(
@@ -142,6 +145,15 @@ class OptionSelector(EGreedyModule):
         in closed form instead of one tensor op per frame)."""
         decay = frames * (self.eps_init - self.eps_end) / self.annealing_num_steps
         self.eps.data.copy_(torch.maximum(self.eps_end, self.eps - decay))
+
+    def reset_eps(self) -> None:
+        """Epsilon back to ``eps_init``: the annealing of :meth:`step` starts again.
+
+        A continual protocol can call it at a task change so that options are explored anew on
+        the next task (``continual.reset_exploration`` in ``recipes/continual_soc.py``); the
+        loss reads the same buffer, so its eq. 15 expectation follows.
+        """
+        self.eps.data.copy_(self.eps_init)
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The primer carrying ``option`` across steps (``torchrl_options.envs.make_option_primer``).
