@@ -33,23 +33,21 @@ class FusedInnerStepMER(MetaExperienceReplay):
     """MER (Reptile objective) whose every inner step is one compiled function."""
 
     compile_kwargs: dict = {}  # torch.compile's (the check: aot_eager, eager's random numbers)
+    _fused = None
 
     def _fused_step(self):
-        if getattr(self, "_fused", None) is None:
-            loss_module, params = self.loss_module, self.params
-            max_norm, lr = self.max_grad_norm, self.inner_lr
+        if self._fused is None:
 
             def step(batch):
-                out = loss_module(batch)
-                names = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
-                total = sum(out.get(k) for k in names)
-                grads = torch.autograd.grad(total, params, allow_unused=True)
-                grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]
+                # MER's own loss and gradients, traced; only the SGD step differs from
+                # _sgd_step: a torch.where instead of its non-finite branch (one graph)
+                total, out = self._loss(batch)
+                grads = self._grads(total)
                 with torch.no_grad():
                     norm = global_norm(grads)
                     finite = torch.isfinite(norm)
-                    scale = (max_norm / (norm + 1e-6)).clamp(max=1.0) * lr
-                    for p, g in zip(params, grads):  # unrolled by dynamo: no loop at run time
+                    scale = (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0) * self.inner_lr
+                    for p, g in zip(self.params, grads):  # unrolled by dynamo: no run-time loop
                         p.copy_(torch.where(finite, p - scale * g, p))
                 return total.detach(), out.detach(), grads, finite
 
@@ -63,6 +61,7 @@ class FusedInnerStepMER(MetaExperienceReplay):
         sequence.insert(position, batch)
         current_grads = memory_grads = None
         for index, minibatch in enumerate(sequence):
+            # one key set for current and memory batches (as MER's compiled loss selects)
             total, out, grads, finite = fused(minibatch.select(*self._loss_in_keys, strict=False))
             log.add(out, total, index == position)
             log.skipped_steps += int(not bool(finite))
@@ -80,7 +79,6 @@ def _runner(batch, compiled: bool, fused: bool, **fused_compile) -> Runner:
     runner = Runner(make_soc(5, 1, 4, 128, 2, moe=True), batch, compiled, mer=True)
     if fused:
         runner.mer.__class__ = FusedInnerStepMER  # same state, the inner step replaced
-        runner.mer._fused = None
         runner.mer.compile_kwargs = fused_compile
     return runner
 
