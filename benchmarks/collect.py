@@ -264,7 +264,7 @@ def main() -> None:
             )
             print(
                 f"  {name} / option policy  {best[name] / option:.2f}x   (per repetition "
-                f"{format_ratios(per_rep)}; CPU us per frame "
+                f"{format_ratios(per_rep)}; CPU us per frame vs eager "
                 f"{1e6 / best[name] - 1e6 / option:+.0f})"
             )
     print(f"  option / raw dm_control   {option / best['raw dm_control']:.2f}x")

@@ -1,0 +1,134 @@
+"""The default recipe end to end, eager vs ``compile.compile=true``, side by side (issue 13).
+
+Each round runs ``recipes/continual_soc.py`` twice at once, one torch thread each (both cores of
+a 2-core machine): as given, and with ``compile.compile=true``. It prints each run's time in the
+training loop (``results.json``'s ``wall_time_s``: compile time included) and their ratio, the
+same for the whole processes (start-up, imports and the final plots included), the
+ratio after warm-up (between the evaluations at ``--warm-frames`` and the last one, read from
+each run's log), and each run's average performance. The compiled runs share one inductor cache
+(``TORCHINDUCTOR_CACHE_DIR``, empty at the start unless ``--cache-dir`` names a filled one), so
+round 1 pays a cold compile and later rounds show what the FX-graph cache saves::
+
+    python benchmarks/end_to_end.py --rounds 2
+    python benchmarks/end_to_end.py --rounds 1 sequence=reversed_actuator   # any recipe override
+
+The run folders are under ``--runs`` (default ``benchmarks/runs/end_to_end``), replaced each time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+from _common import ROOT, make_parser
+
+RECIPE = ROOT / "recipes" / "continual_soc.py"
+# hydra's job log line of an evaluation point, e.g. "[2026-12-21 17:20:06,463][continual_soc][INFO] - frame 2000 eval"
+EVAL_LINE = re.compile(r"^\[([0-9-]+ [0-9:]+,[0-9]+)\]\[continual_soc\]\[INFO\] - frame (\d+) eval")
+
+
+def eval_times(log: Path) -> dict[int, datetime]:
+    """Frame -> wall-clock time of each evaluation point in a run's ``continual_soc.log``."""
+    times = {}
+    for line in log.read_text().splitlines():
+        match = EVAL_LINE.match(line)
+        if match:
+            times[int(match.group(2))] = datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f")
+    return times
+
+
+def after_warm_up(times: dict[int, datetime], warm_frames: int) -> tuple[int, int, float]:
+    """``(first frame, last frame, seconds)`` between the first evaluation at or after
+    ``warm_frames`` and the last one."""
+    frames = sorted(f for f in times if f >= warm_frames)
+    if len(frames) < 2:
+        raise SystemExit(
+            f"fewer than two evaluations after frame {warm_frames}: lower --warm-frames"
+        )
+    return frames[0], frames[-1], (times[frames[-1]] - times[frames[0]]).total_seconds()
+
+
+def start(run_dir: Path, overrides: list[str], cache_dir: Path, log) -> subprocess.Popen:
+    shutil.rmtree(run_dir, ignore_errors=True)
+    run_dir.mkdir(parents=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir)
+    cmd = [sys.executable, str(RECIPE), *overrides, f"hydra.run.dir={run_dir}", "resume=false"]
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+
+
+def run_round(index: int, args, cache_dir: Path) -> None:
+    variants = {"eager": args.overrides, "compiled": [*args.overrides, "compile.compile=true"]}
+    procs, logs = {}, {}
+    for name, overrides in variants.items():
+        run_dir = args.runs / f"round{index}_{name}"
+        logs[name] = open(args.runs / f"round{index}_{name}.out", "w")
+        procs[name] = (start(run_dir, overrides, cache_dir, logs[name]), run_dir)
+    started = time.monotonic()
+    codes, process_s = {}, {}
+    while len(codes) < len(procs):  # both, even if one fails; each one's exit time
+        for name, (proc, _) in procs.items():
+            if name not in codes and proc.poll() is not None:
+                codes[name], process_s[name] = proc.returncode, time.monotonic() - started
+        time.sleep(0.5)
+    for log in logs.values():
+        log.close()
+    failed = [
+        f"{name} (exit {code}, see {logs[name].name})" for name, code in codes.items() if code
+    ]
+    if failed:
+        raise SystemExit(f"run failed: {', '.join(failed)}")
+    results = {}
+    for name, (_, run_dir) in procs.items():
+        res = json.loads((run_dir / "results.json").read_text())
+        first, last, seconds = after_warm_up(
+            eval_times(run_dir / "continual_soc.log"), args.warm_frames
+        )
+        results[name] = (
+            res["wall_time_s"],
+            seconds,
+            first,
+            last,
+            res["metrics"]["average_performance"],
+        )
+    (eager, eager_warm, first, last, eager_ap), (comp, comp_warm, *_, comp_ap) = results.values()
+    whole_eager, whole_comp = process_s["eager"], process_s["compiled"]
+    print(
+        f"round {index}: in the loop eager {eager:.0f} s, compiled {comp:.0f} s -> "
+        f"{eager / comp:.2f}x end to end (compile time included); whole process {whole_eager:.0f} s "
+        f"vs {whole_comp:.0f} s -> {whole_eager / whole_comp:.2f}x; frames {first}-{last}: "
+        f"{eager_warm:.0f} s vs {comp_warm:.0f} s -> {eager_warm / comp_warm:.2f}x after warm-up; "
+        f"average performance eager {eager_ap:.3f}, compiled {comp_ap:.3f}",
+        flush=True,
+    )
+
+
+def main() -> None:
+    parser = make_parser(__doc__, threads=False)
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument(
+        "--warm-frames", type=int, default=4000, help="frame after which warm-up is over"
+    )
+    parser.add_argument(
+        "--cache-dir", type=Path, default=None, help="inductor cache (default: a new empty one)"
+    )
+    parser.add_argument("--runs", type=Path, default=ROOT / "benchmarks" / "runs" / "end_to_end")
+    parser.add_argument("overrides", nargs="*", help="recipe overrides for both runs")
+    args = parser.parse_args()
+    args.runs.mkdir(parents=True, exist_ok=True)
+    cache_dir = args.cache_dir or Path(tempfile.mkdtemp(prefix="inductor_cache_"))
+    print(f"inductor cache {cache_dir}; runs in {args.runs}", flush=True)
+    for index in range(1, args.rounds + 1):
+        run_round(index, args, cache_dir)
+
+
+if __name__ == "__main__":
+    main()
