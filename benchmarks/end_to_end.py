@@ -42,6 +42,8 @@ def eval_times(log: Path) -> dict[int, datetime]:
         match = EVAL_LINE.match(line)
         if match:
             times[int(match.group(2))] = datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f")
+    if not times:
+        raise SystemExit(f"no 'frame N eval' line in {log}: has the recipe's log format changed?")
     return times
 
 
