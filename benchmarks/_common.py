@@ -8,6 +8,7 @@ The scripts are run as files (``python benchmarks/<script>.py``), which puts thi
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -19,9 +20,11 @@ from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 __all__ = [
+    "RECIPE",
     "ROOT",
     "format_ratios",
     "make_parser",
+    "one_thread_env",
     "round_ratios",
     "sac_actor",
     "sac_qvalue",
@@ -31,6 +34,13 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository
+RECIPE = ROOT / "recipes" / "continual_soc.py"  # what the sweep and end-to-end scripts run
+
+
+def one_thread_env(**extra: str) -> dict[str, str]:
+    """This process's environment for a recipe subprocess with one thread (two such runs use
+    both cores of a 2-core machine), plus ``extra`` variables."""
+    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", **extra)
 
 
 def make_parser(

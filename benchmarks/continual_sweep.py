@@ -17,7 +17,6 @@ Two jobs with one torch thread each use both cores of a 2-core machine.
 from __future__ import annotations
 
 import itertools
-import os
 import shutil
 import subprocess
 import sys
@@ -25,9 +24,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import ROOT, make_parser
+from _common import RECIPE, ROOT, make_parser, one_thread_env
 
-RECIPE = ROOT / "recipes" / "continual_soc.py"
 DEFAULT_METHODS = ["sac", "sac+perfect_memory", "sac+reservoir", "sac_mer", "soc", "soc_moe",
                    "soc_moe_mer"]  # fmt: skip
 SUFFIXES = {
@@ -62,7 +60,7 @@ def run_one(sequence: str, method: str, seed: int, extra: list[str], runs: Path,
     cmd = [sys.executable, str(RECIPE), f"sequence={sequence}", f"seed={seed}",
            *method_overrides(method), f"hydra.run.dir={run_dir}", "resume=true",
            "logger.backend=csv", *extra]  # fmt: skip
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env = one_thread_env()
     started = time.time()
     with open(run_dir / "sweep.log", "a") as out:
         proc = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)

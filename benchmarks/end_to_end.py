@@ -18,7 +18,6 @@ The run folders are under ``--runs`` (default ``benchmarks/runs/end_to_end``), r
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -28,9 +27,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from _common import ROOT, make_parser
+from _common import RECIPE, ROOT, make_parser, one_thread_env
 
-RECIPE = ROOT / "recipes" / "continual_soc.py"
 # hydra's job log line of an evaluation point, e.g. "[2026-12-21 17:20:06,463][continual_soc][INFO] - frame 2000 eval"
 EVAL_LINE = re.compile(r"^\[([0-9-]+ [0-9:]+,[0-9]+)\]\[continual_soc\]\[INFO\] - frame (\d+) eval")
 
@@ -58,11 +56,22 @@ def after_warm_up(times: dict[int, datetime], warm_frames: int) -> tuple[int, in
     return frames[0], frames[-1], (times[frames[-1]] - times[frames[0]]).total_seconds()
 
 
+def summary(run_dir: Path, warm_frames: int) -> dict:
+    """A finished run's in-loop seconds, seconds and frames after warm-up, average performance."""
+    results = json.loads((run_dir / "results.json").read_text())
+    first, last, seconds = after_warm_up(eval_times(run_dir / "continual_soc.log"), warm_frames)
+    return {
+        "loop_s": results["wall_time_s"],
+        "warm_s": seconds,
+        "frames": (first, last),
+        "average_performance": results["metrics"]["average_performance"],
+    }
+
+
 def start(run_dir: Path, overrides: list[str], cache_dir: Path, log) -> subprocess.Popen:
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir)
+    env = one_thread_env(TORCHINDUCTOR_CACHE_DIR=str(cache_dir))
     cmd = [sys.executable, str(RECIPE), *overrides, f"hydra.run.dir={run_dir}", "resume=false"]
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
 
@@ -88,27 +97,16 @@ def run_round(index: int, args, cache_dir: Path) -> None:
     ]
     if failed:
         raise SystemExit(f"run failed: {', '.join(failed)}")
-    results = {}
-    for name, (_, run_dir) in procs.items():
-        res = json.loads((run_dir / "results.json").read_text())
-        first, last, seconds = after_warm_up(
-            eval_times(run_dir / "continual_soc.log"), args.warm_frames
-        )
-        results[name] = (
-            res["wall_time_s"],
-            seconds,
-            first,
-            last,
-            res["metrics"]["average_performance"],
-        )
-    (eager, eager_warm, first, last, eager_ap), (comp, comp_warm, *_, comp_ap) = results.values()
+    eager, comp = (summary(procs[name][1], args.warm_frames) for name in ("eager", "compiled"))
     whole_eager, whole_comp = process_s["eager"], process_s["compiled"]
+    first, last = eager["frames"]
     print(
-        f"round {index}: in the loop eager {eager:.0f} s, compiled {comp:.0f} s -> "
-        f"{eager / comp:.2f}x end to end (compile time included); whole process {whole_eager:.0f} s "
-        f"vs {whole_comp:.0f} s -> {whole_eager / whole_comp:.2f}x; frames {first}-{last}: "
-        f"{eager_warm:.0f} s vs {comp_warm:.0f} s -> {eager_warm / comp_warm:.2f}x after warm-up; "
-        f"average performance eager {eager_ap:.3f}, compiled {comp_ap:.3f}",
+        f"round {index}: in the loop eager {eager['loop_s']:.0f} s, compiled {comp['loop_s']:.0f} s "
+        f"-> {eager['loop_s'] / comp['loop_s']:.2f}x end to end (compile time included); whole "
+        f"process {whole_eager:.0f} s vs {whole_comp:.0f} s -> {whole_eager / whole_comp:.2f}x; "
+        f"frames {first}-{last}: {eager['warm_s']:.0f} s vs {comp['warm_s']:.0f} s -> "
+        f"{eager['warm_s'] / comp['warm_s']:.2f}x after warm-up; average performance eager "
+        f"{eager['average_performance']:.3f}, compiled {comp['average_performance']:.3f}",
         flush=True,
     )
 
