@@ -10,7 +10,8 @@ the comparison can be regenerated with one command::
 
 A method is named as the recipe names it in ``results.json`` (``method``): an algo, then
 ``+``-joined protocol changes: ``modular``, ``perfect_memory``, ``reservoir``, ``oracle``
-(observable mode), ``reset_optimizer``, ``reset_alpha``, ``reset_exploration`` — e.g. ``sac+perfect_memory``.
+(observable mode), ``context`` (transition context), ``state_only_actor`` (the context hidden
+from the actor), ``reset_optimizer``, ``reset_alpha``, ``reset_exploration`` — e.g. ``sac+perfect_memory``.
 Two jobs with one torch thread each use both cores of a 2-core machine.
 """
 
@@ -34,6 +35,7 @@ SUFFIXES = {
     "reservoir": "continual.replay=reservoir",
     "oracle": "env.observable_mode=true",
     "context": "env.transition_context=true",
+    "state_only_actor": "model.actor_reads_context=false",
     "reset_optimizer": "continual.reset_optimizer=true",
     "reset_alpha": "continual.reset_alpha=true",
     "reset_exploration": "continual.reset_exploration=true",

@@ -164,6 +164,7 @@ class ModelConfig:
     expert_hidden: int = key(POSITIVE)
     gate: str = key(OneOf(GATES))
     sharing: str = key(OneOf(SHARING))
+    actor_reads_context: bool = key()
 
 
 @dataclass
@@ -494,6 +495,13 @@ def validate_config(cfg: DictConfig) -> DictConfig:
     if cfg.modular and not is_option_algo(cfg.algo):
         raise ConfigError(
             f"modular=true needs an option algo (soc, soc_moe, soc_moe_mer), got algo={cfg.algo}"
+        )
+    if not cfg.model.actor_reads_context and (not cfg.env.transition_context or cfg.modular):
+        raise ConfigError(
+            "model.actor_reads_context=false hides the transition context from the actor: it "
+            "needs env.transition_context=true and modular=false (the modular network's "
+            f"components share their first layer), got env.transition_context="
+            f"{str(cfg.env.transition_context).lower()} modular={str(cfg.modular).lower()}"
         )
     _check_device(cfg.device)
     names = _check_tasks(cfg)

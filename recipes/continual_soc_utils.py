@@ -45,6 +45,7 @@ from torchrl_options.data import ReservoirWriter
 from torchrl_options.envs import (
     ContinualSchedule,
     Mode,
+    TransitionContext,
     collector_runtime_state,
     eval_mode,
     evaluate_modes,
@@ -55,6 +56,7 @@ from torchrl_options.envs import (
 from torchrl_options.envs.access import unwrap_env
 from torchrl_options.evaluation.option_stats import option_log_dict
 from torchrl_options.modules import (
+    LeadingFeatures,
     OptionSelector,
     make_intra_option_critic,
     make_modular_option_heads,
@@ -75,7 +77,9 @@ logger = logging.getLogger(__name__)
 def method_label(cfg: DictConfig) -> str:
     """The name a comparison gives this run's method: the algo, then what differs from the
     algo's default protocol, e.g. ``sac``, ``sac+perfect_memory``, ``sac+reservoir``,
-    ``sac+oracle`` (observable mode), ``sac_mer+context`` (transition context), ``soc_moe_mer+modular``, ``sac+reset_optimizer``."""
+    ``sac+oracle`` (observable mode), ``sac_mer+context`` (transition context),
+    ``soc_moe_mer+context+state_only_actor`` (the context hidden from the actor),
+    ``soc_moe_mer+modular``, ``sac+reset_optimizer``."""
     parts = [str(cfg.algo)]
     if bool(cfg.modular):
         parts.append("modular")
@@ -85,6 +89,8 @@ def method_label(cfg: DictConfig) -> str:
         parts.append("oracle")
     if bool(cfg.env.transition_context):
         parts.append("context")
+    if not bool(cfg.model.actor_reads_context):
+        parts.append("state_only_actor")
     for key in ("reset_optimizer", "reset_alpha", "reset_exploration"):
         if bool(cfg.continual[key]):
             parts.append(key)
@@ -177,17 +183,38 @@ class Agent:
     networks: dict[str, nn.Module]  # for expert-usage logging
 
 
-def _sac_actor(obs_dim: int, action_spec, num_cells: int) -> ProbabilisticActor:
+def actor_observation_features(cfg: DictConfig, env) -> int | None:
+    """How many leading observation features the actor reads: ``None`` (all of them) unless
+    ``model.actor_reads_context=false``, then the state without the transition context
+    (``TransitionContext.state_dim``), so only the critics and the option level see the
+    history."""
+    if bool(cfg.model.actor_reads_context):
+        return None
+    env.observation_spec  # noqa: B018 - builds the specs, which sets state_dim
+    contexts = [t for t in env.transform if isinstance(t, TransitionContext)]
+    if len(contexts) != 1 or contexts[0].state_dim is None:
+        raise ValueError(
+            "model.actor_reads_context=false needs the env's TransitionContext "
+            "(env.transition_context=true)"
+        )
+    return contexts[0].state_dim
+
+
+def _sac_actor(
+    obs_dim: int, action_spec, num_cells: int, read_features: int | None = None
+) -> ProbabilisticActor:
     action_dim = action_spec.shape[-1]
     net = nn.Sequential(
         MLP(
-            in_features=obs_dim,
+            in_features=obs_dim if read_features is None else read_features,
             out_features=2 * action_dim,
             num_cells=[num_cells, num_cells],
             activation_class=nn.ReLU,
         ),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
     )
+    if read_features is not None:
+        net = LeadingFeatures(net, read_features)
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
     return make_squashed_gaussian_actor(module, action_spec)
 
@@ -225,8 +252,9 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
     obs_dim = obs_spec.shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
     num_cells = int(cfg.model.num_cells)
+    read_features = actor_observation_features(cfg, env)
     if not is_option_algo(cfg.algo):
-        actor = _sac_actor(obs_dim, action_spec, num_cells)
+        actor = _sac_actor(obs_dim, action_spec, num_cells, read_features)
         qvalue = _sac_qvalue(obs_dim, action_spec.shape[-1], num_cells)
         loss = SACLoss(
             actor,
@@ -274,6 +302,7 @@ def _build_agent(cfg: DictConfig, env) -> Agent:
             actor_backbone="moe" if "moe" in cfg.algo else "per_option",
             num_cells=num_cells,
             env=env,
+            actor_observation_features=read_features,
             **moe,
             **selector_kwargs,
         )

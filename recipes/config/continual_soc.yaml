@@ -34,6 +34,8 @@ model:
   expert_hidden: 64      # modular variant: width inside each expert (plain soc_moe: model.num_cells)
   gate: topk             # topk | product_key (thousands of experts) | softmax
   sharing: components    # modular only: components | options | none
+  actor_reads_context: true # false: with env.transition_context, the (intra-option) actor reads
+                         # the state only; the option level and the critics read the history
 
 loss:
   gamma: 0.99

@@ -8,7 +8,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_options.modules import make_intra_option_actor
+from torchrl_options.modules import LeadingFeatures, make_intra_option_actor
 
 ACTION = Bounded(-2.0, 2.0, shape=(2,))
 
@@ -102,6 +102,13 @@ def test_actor_from_batched_env_specs_has_unbatched_bounds():
             "backbone must be 'moe' or 'per_option'",
         ),
         ((5, ACTION, 4), {"k": 9, "num_experts": 8}, ValueError, "k must be"),
+        (
+            (5, ACTION, 4),
+            {"observation_features": 6},
+            ValueError,
+            r"observation_features must be None or an integer in \[1, 5\]",
+        ),
+        ((5, ACTION, 4), {"observation_features": 0}, ValueError, "observation_features"),
     ],
 )
 def test_bad_input_raises_naming_the_parameter(args, kwargs, error, match):
@@ -125,3 +132,35 @@ def test_tensordict_out_call_goes_through_probabilistic_actor():
     out = TensorDict(batch_size=[8])
     result = actor(_td(8), tensordict_out=out)
     assert result is out and {"action", "action_log_prob"} <= set(out.keys())
+
+
+@pytest.mark.parametrize("backbone", ["moe", "per_option"])
+def test_observation_features_reads_only_the_leading_features(backbone):
+    """``observation_features=3`` of a 5-wide observation: the trailing features (a transition
+    context) change nothing, the leading ones do, and only the read width has weights."""
+    torch.manual_seed(0)
+    actor = make_intra_option_actor(
+        5, ACTION, 4, backbone=backbone, num_cells=16, observation_features=3
+    )
+    assert isinstance(actor.module[0].module, LeadingFeatures)
+    assert actor.observation_dim == 5  # what it reads from the tensordict
+    actor.eval()  # no gate noise
+    td = _td(b=8)
+    other_tail = td.clone()
+    other_tail["observation"][:, 3:] = torch.randn(8, 2) * 10
+    other_head = td.clone()
+    other_head["observation"][:, :3] += 1.0
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(td)["action"]
+        assert torch.equal(actor(other_tail)["action"], action)
+        assert not torch.allclose(actor(other_head)["action"], action)
+    first = next(p for p in actor.parameters() if p.dim() >= 2)
+    assert 3 in first.shape and 5 not in first.shape
+
+
+def test_leading_features_refuses_a_narrower_input():
+    net = LeadingFeatures(torch.nn.Linear(4, 1), 4)
+    with pytest.raises(ValueError, match="reads the first 4 features, but its input has 3"):
+        net(torch.randn(2, 3))
+    with pytest.raises(ValueError, match="num_features must be an integer >= 1"):
+        LeadingFeatures(torch.nn.Linear(4, 1), 0)

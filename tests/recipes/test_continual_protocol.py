@@ -317,3 +317,52 @@ def test_transition_context_reaches_the_replay_and_the_method_label(recipe, util
     assert torch.equal(replayed["next", "observation"][..., 5:10], replayed["observation"][..., :5])
     assert results["method"] == "soc_moe_mer+context"
     assert math.isfinite(results["metrics"]["average_performance"])
+
+
+def _actor_action(agent, observation: torch.Tensor, option_algo: bool) -> torch.Tensor:
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    td = TensorDict(observation=observation, batch_size=observation.shape[:1])
+    if option_algo:
+        td["option"] = torch.zeros(observation.shape[0], dtype=torch.long)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        return agent.loss.actor_network(td)["action"]
+
+
+@pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
+def test_state_only_actor_ignores_the_context_the_critics_read(utils, algo):
+    """``model.actor_reads_context=false`` (issue 14 §4, the third change): the actor reads the
+    5 state features of cartpole, the critics (and, for option algos, the option level) all 12."""
+    cfg = _compose(
+        [*TINY, f"algo={algo}", "env.transition_context=true", "model.actor_reads_context=false"]
+    )
+    env = utils.make_env(cfg, seed=0)
+    agent = utils.make_agent(cfg, env)
+    env.close()
+    agent.networks["actor"].eval()  # no gate noise
+    torch.manual_seed(0)
+    observation = torch.randn(6, 12)
+    new_context = observation.clone()
+    new_context[:, 5:] = torch.randn(6, 7)
+    new_state = observation.clone()
+    new_state[:, :5] += 1.0
+    option_algo = algo != "sac"
+    action = _actor_action(agent, observation, option_algo)
+    assert torch.equal(_actor_action(agent, new_context, option_algo), action)
+    assert not torch.allclose(_actor_action(agent, new_state, option_algo), action)
+    critics = [agent.loss.qvalue_network] if algo == "sac" else [agent.networks["option_value"]]
+    for critic in critics:
+        first = next(p for p in critic.parameters() if p.dim() >= 2)
+        assert 12 in first.shape or 12 + 1 in first.shape  # reads the whole observation
+    assert utils.method_label(cfg) == f"{algo}+context+state_only_actor"
+
+
+def test_state_only_actor_trains_end_to_end(recipe, tmp_path):
+    cfg, _, results = _run(
+        recipe,
+        tmp_path,
+        ["algo=soc_moe_mer", "env.transition_context=true", "model.actor_reads_context=false"],
+    )
+    assert results["method"] == "soc_moe_mer+context+state_only_actor"
+    assert math.isfinite(results["metrics"]["average_performance"])

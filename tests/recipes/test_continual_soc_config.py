@@ -97,6 +97,15 @@ MORE_CASES = [
     (["env.observable_mode=yes"], "env.observable_mode must be true or false, got 'yes'"),
     (["eval.reference_paths=somefile"], "eval.reference_paths must be a list of paths"),
     (["+mer.memory_size=5"], "unknown key mer.memory_size: it is now continual.memory_size"),
+    (
+        ["model.actor_reads_context=false"],  # nothing to hide without the context
+        "model.actor_reads_context=false hides the transition context from the actor: it needs "
+        "env.transition_context=true and modular=false",
+    ),
+    (
+        ["model.actor_reads_context=false", "env.transition_context=true", "modular=true"],
+        "got env.transition_context=true modular=true",
+    ),
     (["+foo=1"], "unknown key foo; the config accepts: algo, modular, seed,"),
     (["~env.tasks"], "env.tasks is missing: it must be a list of tasks"),
     (

@@ -35,6 +35,11 @@ class TransitionContext(Transform):
     carries the context too. Partial resets of batched envs are merged by TorchRL (only the
     reset entries take the zero context).
 
+    After the env's specs are built, ``state_dim`` is the width of the observation before the
+    context (``o_t`` alone): an actor built with ``observation_features=state_dim``
+    (:func:`~torchrl_options.modules.make_intra_option_actor`) ignores the history that the
+    option level and the critics read.
+
     Place it after the observation is one float vector (``CatTensors`` and ``DoubleToFloat``),
     as :func:`~torchrl_options.envs.make_hidden_mode_env` does with
     ``transition_context=True``.
@@ -63,6 +68,8 @@ class TransitionContext(Transform):
         True
         >>> torch.equal(td["next", "observation"][0, 10:11], td["action"][0])
         True
+        >>> env.transform[-1].state_dim
+        5
     """
 
     def __init__(
@@ -76,6 +83,7 @@ class TransitionContext(Transform):
         self.action_key = action_key
         self.reward_key = reward_key
         self._action_reward_dim_value: int | None = None
+        self.state_dim: int | None = None  # set with the observation spec
 
     def _context(self, observation: torch.Tensor, previous: list[torch.Tensor]) -> torch.Tensor:
         parts = [observation]
@@ -119,6 +127,7 @@ class TransitionContext(Transform):
                 f"vector (after CatTensors and DoubleToFloat), got {spec}."
             )
         dim = spec.shape[-1]
+        self.state_dim = int(dim)
         observation_spec[self.observation_key] = Unbounded(
             shape=(*spec.shape[:-1], 2 * dim + self._action_reward_dim()),
             dtype=spec.dtype,

@@ -13,6 +13,7 @@ from torchrl_options.modules.heads import (
 from torchrl_options.modules.modular import make_modular_option_heads
 from torchrl_options.modules.moe import MixtureOfExperts, moe_balancing_loss, moe_expert_usage
 from torchrl_options.modules.option_actor import (
+    LeadingFeatures,
     make_intra_option_actor,
     make_squashed_gaussian_actor,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "MixtureOfExperts",
     "moe_balancing_loss",
     "moe_expert_usage",
+    "LeadingFeatures",
     "make_intra_option_actor",
     "make_squashed_gaussian_actor",
     "make_intra_option_critic",

@@ -22,6 +22,7 @@ from torchrl_options.modules.option_networks import OptionMoE, OptionwiseMLP
 
 __all__ = [
     "IntraOptionPolicyNet",
+    "LeadingFeatures",
     "make_intra_option_actor",
     "option_actor_from_net",
     "make_squashed_gaussian_actor",
@@ -106,6 +107,45 @@ class IntraOptionPolicyNet(nn.Module):
         return self.param_extractor(self.backbone(observation, option))
 
 
+class LeadingFeatures(nn.Module):
+    """Calls ``module`` on the first ``num_features`` entries of its first input's last dim.
+
+    What lets an actor ignore what a transform appended to the observation, e.g. the previous
+    transition of :class:`~torchrl_options.envs.TransitionContext`, while every other network
+    reads the whole of it: the replay and the losses keep one ``observation`` entry, and the
+    slice is a view, so it costs nothing. The other inputs (an option index) pass unchanged.
+
+    Args:
+        module: the wrapped network, ``(x[..., :num_features], *rest) -> out``.
+        num_features: how many leading features it reads, ``>= 1``.
+
+    Examples:
+        >>> import torch
+        >>> net = LeadingFeatures(torch.nn.Linear(3, 2), 3)
+        >>> x = torch.randn(4, 5)
+        >>> torch.equal(net(x), net(torch.cat([x[:, :3], torch.randn(4, 2)], -1)))
+        True
+    """
+
+    def __init__(self, module: nn.Module, num_features: int) -> None:
+        super().__init__()
+        if isinstance(num_features, bool) or not isinstance(num_features, int) or num_features < 1:
+            raise ValueError(f"num_features must be an integer >= 1, got {num_features!r}.")
+        self.module = module
+        self.num_features = num_features
+
+    def forward(self, x: torch.Tensor, *rest: torch.Tensor):
+        if x.shape[-1] < self.num_features:
+            raise ValueError(
+                f"LeadingFeatures reads the first {self.num_features} features, but its input "
+                f"has {x.shape[-1]}."
+            )
+        return self.module(x[..., : self.num_features], *rest)
+
+    def extra_repr(self) -> str:
+        return f"num_features={self.num_features}"
+
+
 def make_intra_option_actor(
     observation_spec: TensorSpec | int,
     action_spec: TensorSpec,
@@ -118,6 +158,7 @@ def make_intra_option_actor(
     depth: int = 1,
     noisy_gating: bool = True,
     moe_kwargs: dict | None = None,
+    observation_features: int | None = None,
     observation_key: NestedKey = "observation",
     option_key: NestedKey = "option",
     action_key: NestedKey = "action",
@@ -139,6 +180,11 @@ def make_intra_option_actor(
     Keyword Args:
         backbone, num_experts, k, num_cells, depth, noisy_gating, moe_kwargs: see
             :class:`IntraOptionPolicyNet`.
+        observation_features: read only the first this many features of the observation
+            (:class:`LeadingFeatures`), e.g. the state without the previous transition that
+            :class:`~torchrl_options.envs.TransitionContext` appended
+            (``TransitionContext.state_dim``), so that only the option level and the critics see
+            the history. ``None`` (default): the whole observation.
         observation_key, option_key, action_key: tensordict keys.
 
     Examples:
@@ -154,8 +200,18 @@ def make_intra_option_actor(
     action_spec = check_action_spec(action_spec)
     observation_dim = feature_dim(observation_spec, observation_key, "observation_spec")
     action_dim = int(action_spec.shape[-1])
+    read_dim = observation_dim if observation_features is None else observation_features
+    if (
+        isinstance(read_dim, bool)
+        or not isinstance(read_dim, int)
+        or not 1 <= read_dim <= observation_dim
+    ):
+        raise ValueError(
+            f"observation_features must be None or an integer in [1, {observation_dim}] (the "
+            f"observation's width), got {observation_features!r}."
+        )
     net = IntraOptionPolicyNet(
-        observation_dim,
+        read_dim,
         action_dim,
         num_options,
         backbone=backbone,
@@ -166,6 +222,8 @@ def make_intra_option_actor(
         noisy_gating=noisy_gating,
         moe_kwargs=moe_kwargs,
     )
+    if observation_features is not None:
+        net = LeadingFeatures(net, observation_features)
     return option_actor_from_net(
         net,
         action_spec,

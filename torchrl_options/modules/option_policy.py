@@ -227,6 +227,7 @@ def make_option_agent(
     num_cells: int = 256,
     noisy_gating: bool = True,
     moe_kwargs: dict | None = None,
+    actor_observation_features: int | None = None,
     eps_init: float = 1.0,
     eps_end: float = 0.05,
     annealing_num_steps: int = 10_000,
@@ -247,6 +248,9 @@ def make_option_agent(
             the actor; MoE critics and terminations use clean gates).
         moe_kwargs: extra :class:`~torchrl_options.modules.MixtureOfExperts` arguments for
             every MoE built (e.g. ``{"gate": "product_key", "sparse_grad": True}``).
+        actor_observation_features: the intra-option actor reads only this many leading
+            observation features (``observation_features`` of :func:`make_intra_option_actor`);
+            the termination head and both critics read the whole observation.
         eps_init, eps_end, annealing_num_steps: :class:`OptionSelector` schedule.
         env: when given, the policy is checked against its specs.
 
@@ -264,6 +268,7 @@ def make_option_agent(
         num_options,
         backbone=actor_backbone,
         noisy_gating=noisy_gating,
+        observation_features=actor_observation_features,
         **sizes,
         **moe,
     )
