@@ -4,8 +4,8 @@ Each round runs ``recipes/continual_soc.py`` twice at once, one torch thread eac
 a 2-core machine): as given, and with ``compile.compile=true``. It prints each run's time in the
 training loop (``results.json``'s ``wall_time_s``: compile time included) and their ratio, the
 same for the whole processes (start-up, imports and the final plots included), the
-ratio after warm-up (between the evaluations at ``--warm-frames`` and the last one, read from
-each run's log), and each run's average performance. The compiled runs share one inductor cache
+ratio after warm-up (between the evaluations at ``--warm-frames`` and the last one, from
+``results.json``'s ``eval_wall_s``), and each run's average performance. The compiled runs share one inductor cache
 (``TORCHINDUCTOR_CACHE_DIR``, empty at the start unless ``--cache-dir`` names a filled one), so
 round 1 pays a cold compile and later rounds show what the FX-graph cache saves::
 
@@ -18,48 +18,33 @@ The run folders are under ``--runs`` (default ``benchmarks/runs/end_to_end``), r
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
 from _common import RECIPE, ROOT, make_parser, one_thread_env
 
-# hydra's job log line of an evaluation point, e.g. "[2026-12-21 17:20:06,463][continual_soc][INFO] - frame 2000 eval"
-EVAL_LINE = re.compile(r"^\[([0-9-]+ [0-9:]+,[0-9]+)\]\[continual_soc\]\[INFO\] - frame (\d+) eval")
 
-
-def eval_times(log: Path) -> dict[int, datetime]:
-    """Frame -> wall-clock time of each evaluation point in a run's ``continual_soc.log``."""
-    times = {}
-    for line in log.read_text().splitlines():
-        match = EVAL_LINE.match(line)
-        if match:
-            times[int(match.group(2))] = datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f")
-    if not times:
-        raise SystemExit(f"no 'frame N eval' line in {log}: has the recipe's log format changed?")
-    return times
-
-
-def after_warm_up(times: dict[int, datetime], warm_frames: int) -> tuple[int, int, float]:
+def after_warm_up(eval_wall_s: list[list[float]], warm_frames: int) -> tuple[int, int, float]:
     """``(first frame, last frame, seconds)`` between the first evaluation at or after
-    ``warm_frames`` and the last one."""
+    ``warm_frames`` and the last one, from ``results.json``'s ``eval_wall_s`` (``[frames,
+    training-loop seconds]`` of each evaluation point)."""
+    times = {int(frames): float(seconds) for frames, seconds in eval_wall_s}
     frames = sorted(f for f in times if f >= warm_frames)
     if len(frames) < 2:
         raise SystemExit(
             f"fewer than two evaluations after frame {warm_frames}: lower --warm-frames"
         )
-    return frames[0], frames[-1], (times[frames[-1]] - times[frames[0]]).total_seconds()
+    return frames[0], frames[-1], times[frames[-1]] - times[frames[0]]
 
 
 def summary(run_dir: Path, warm_frames: int) -> dict:
     """A finished run's in-loop seconds, seconds and frames after warm-up, average performance."""
     results = json.loads((run_dir / "results.json").read_text())
-    first, last, seconds = after_warm_up(eval_times(run_dir / "continual_soc.log"), warm_frames)
+    first, last, seconds = after_warm_up(results["eval_wall_s"], warm_frames)
     return {
         "loop_s": results["wall_time_s"],
         "warm_s": seconds,

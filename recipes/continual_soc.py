@@ -134,6 +134,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "frames": 0,
         "rows": {},
         "curves": {t: [] for t in tasks},
+        # [frames, seconds in the training loop] of each evaluation point, across resumes
+        "eval_wall_s": [],
+        "loop_s": 0.0,  # training-loop seconds up to the checkpoint (a resume adds to it)
         "initial": None,
         "wandb_id": None,
         "next_eval": 0,
@@ -217,6 +220,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         returns = evaluate(eval_policy, eval_env, cfg, names)
         for name, value in returns.items():
             state["curves"][name].append([frames, float(value)])
+        state["eval_wall_s"].append([frames, loop_seconds()])
         if frames == 0:
             state["initial"] = returns
         if at_task_end:
@@ -241,6 +245,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             agent.selector.reset_eps()  # the schema allows it for option algos only
             done.append("option epsilon reset")
         log.info("task change to %s: %s", tasks[next_task], ", ".join(done) or "nothing reset")
+
+    state.setdefault("loop_s", 0.0)  # checkpoints from before eval_wall_s have neither key
+    state.setdefault("eval_wall_s", [])
+    loop_s_before = state["loop_s"]  # this run's training-loop seconds before a resume
+    started = None  # the training loop's start, in this process
+
+    def loop_seconds() -> float:
+        """Seconds in the training loop so far, those before a resume included (evaluations
+        and checkpoints count: they are part of a run's cost)."""
+        return loop_s_before + (0.0 if started is None else time.time() - started)
 
     if state["frames"] == 0 and state["initial"] is None:
         evaluation_point(0)
@@ -306,6 +320,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         if at_task_end and frames < total_frames:
             task_change(frames // frames_per_task)  # before the checkpoint: resume sees it done
         if frames >= state["next_ckpt"] or frames == total_frames:
+            state["loop_s"] = loop_seconds()
             save_checkpoint(
                 ckpt_path,
                 {
@@ -429,6 +444,8 @@ def finish(
             "tasks": tasks,
             "frames": step,
             "wall_time_s": wall_time,
+            # [frames, training-loop seconds] of each evaluation point (resumes included)
+            "eval_wall_s": state["eval_wall_s"],
             "config": OmegaConf.to_container(cfg, resolve=True),
             "plots": [
                 str(p.name)

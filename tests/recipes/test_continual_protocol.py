@@ -258,6 +258,8 @@ def test_diagnostics_reach_results_and_the_checkpoint(recipe, tmp_path):
         "sac_mer+context",
         "soc_moe_mer+context",
         "soc_moe_mer+context+reset_exploration",
+        "soc_moe_mer+context+state_only_actor",
+        "sac+context+state_only_actor",
     ],
 )
 def test_sweep_method_labels_round_trip_through_the_recipe(utils, schema, label, monkeypatch):
@@ -366,3 +368,21 @@ def test_state_only_actor_trains_end_to_end(recipe, tmp_path):
     )
     assert results["method"] == "soc_moe_mer+context+state_only_actor"
     assert math.isfinite(results["metrics"]["average_performance"])
+
+
+def test_end_to_end_benchmark_times_warm_up_from_results_json(monkeypatch):
+    """benchmarks/end_to_end.py's after-warm-up time: the training-loop seconds between the
+    first evaluation at or after ``--warm-frames`` and the last one (results.json's
+    ``eval_wall_s``, written by the recipe)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "end_to_end.py"
+    monkeypatch.syspath_prepend(str(path.parent))
+    spec = importlib.util.spec_from_file_location("end_to_end", path)
+    end_to_end = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(end_to_end)
+    times = [[0, 0.0], [2000, 30.0], [4000, 55.5], [6000, 80.0], [8000, 101.5]]
+    assert end_to_end.after_warm_up(times, 3000) == (4000, 8000, 46.0)
+    with pytest.raises(SystemExit, match="fewer than two evaluations after frame 8000"):
+        end_to_end.after_warm_up(times, 8000)

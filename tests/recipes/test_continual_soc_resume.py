@@ -112,4 +112,12 @@ def test_a_run_killed_after_a_checkpoint_and_resumed_reproduces_the_uninterrupte
     assert resumed["resumed_from_frames"] == 150
     assert resumed["R_raw"] == whole["R_raw"]  # bit for bit (json floats round-trip exactly)
     assert resumed["curves"] == whole["curves"]
+    # each evaluation point's training-loop time, the killed process's seconds carried on
+    for run in (whole, resumed):
+        frames = [f for f, _ in run["eval_wall_s"]]
+        assert frames == sorted({f for curve in run["curves"].values() for f, _ in curve})
+        seconds = [s for _, s in run["eval_wall_s"]]
+        assert seconds[0] == 0.0 and seconds == sorted(seconds) and seconds[-1] > 0
+    killed_s = dict(resumed["eval_wall_s"])[150]
+    assert dict(resumed["eval_wall_s"])[200] > killed_s  # not restarted from 0 on resume
     assert resumed["final_returns"] == whole["final_returns"]
