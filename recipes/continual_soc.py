@@ -136,7 +136,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         "curves": {t: [] for t in tasks},
         # [frames, seconds in the training loop] of each evaluation point, across resumes
         "eval_wall_s": [],
-        "loop_s": 0.0,  # training-loop seconds up to the checkpoint (a resume adds to it)
+        # training-loop seconds up to the checkpoint (a resume adds to it); both stay at their
+        # defaults when a checkpoint from before them is resumed
+        "loop_s": 0.0,
         "initial": None,
         "wandb_id": None,
         "next_eval": 0,
@@ -246,8 +248,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             done.append("option epsilon reset")
         log.info("task change to %s: %s", tasks[next_task], ", ".join(done) or "nothing reset")
 
-    state.setdefault("loop_s", 0.0)  # checkpoints from before eval_wall_s have neither key
-    state.setdefault("eval_wall_s", [])
     loop_s_before = state["loop_s"]  # this run's training-loop seconds before a resume
     started = None  # the training loop's start, in this process
 

@@ -190,9 +190,8 @@ def actor_observation_features(cfg: DictConfig, env) -> int | None:
     history."""
     if bool(cfg.model.actor_reads_context):
         return None
-    env.observation_spec  # noqa: B018 - builds the specs, which sets state_dim
     contexts = [t for t in env.transform if isinstance(t, TransitionContext)]
-    if len(contexts) != 1 or contexts[0].state_dim is None:
+    if len(contexts) != 1:
         raise ValueError(
             "model.actor_reads_context=false needs the env's TransitionContext "
             "(env.transition_context=true)"

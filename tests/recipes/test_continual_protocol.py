@@ -353,10 +353,14 @@ def test_state_only_actor_ignores_the_context_the_critics_read(utils, algo):
     action = _actor_action(agent, observation, option_algo)
     assert torch.equal(_actor_action(agent, new_context, option_algo), action)
     assert not torch.allclose(_actor_action(agent, new_state, option_algo), action)
-    critics = [agent.loss.qvalue_network] if algo == "sac" else [agent.networks["option_value"]]
-    for critic in critics:
-        first = next(p for p in critic.parameters() if p.dim() >= 2)
-        assert 12 in first.shape or 12 + 1 in first.shape  # reads the whole observation
+    # the critic reads the whole observation (sac's Q-value the action too)
+    critic, width = (
+        (agent.loss.qvalue_network, 12 + 1)
+        if algo == "sac"
+        else (agent.networks["option_value"], 12)
+    )
+    first = next(p for p in critic.parameters() if p.dim() >= 2)
+    assert first.shape[-1] == width
     assert utils.method_label(cfg) == f"{algo}+context+state_only_actor"
 
 

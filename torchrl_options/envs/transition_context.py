@@ -35,8 +35,7 @@ class TransitionContext(Transform):
     carries the context too. Partial resets of batched envs are merged by TorchRL (only the
     reset entries take the zero context).
 
-    After the env's specs are built, ``state_dim`` is the width of the observation before the
-    context (``o_t`` alone): an actor built with ``observation_features=state_dim``
+    ``state_dim`` is the width of the observation before the context (``o_t`` alone): an actor built with ``observation_features=state_dim``
     (:func:`~torchrl_options.modules.make_intra_option_actor`) ignores the history that the
     option level and the critics read.
 
@@ -83,7 +82,6 @@ class TransitionContext(Transform):
         self.action_key = action_key
         self.reward_key = reward_key
         self._action_reward_dim_value: int | None = None
-        self.state_dim: int | None = None  # set with the observation spec
 
     def _context(self, observation: torch.Tensor, previous: list[torch.Tensor]) -> torch.Tensor:
         parts = [observation]
@@ -119,6 +117,16 @@ class TransitionContext(Transform):
             self._action_reward_dim_value = int(action_dim + reward_dim)
         return self._action_reward_dim_value
 
+    @property
+    def state_dim(self) -> int:
+        """The width of the observation before the context: the parent env's."""
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError(
+                "TransitionContext.state_dim needs the transform in a TransformedEnv."
+            )
+        return int(parent.observation_spec[self.observation_key].shape[-1])
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec[self.observation_key]
         if not isinstance(spec, Unbounded) or len(spec.shape) < 1:
@@ -127,7 +135,6 @@ class TransitionContext(Transform):
                 f"vector (after CatTensors and DoubleToFloat), got {spec}."
             )
         dim = spec.shape[-1]
-        self.state_dim = int(dim)
         observation_spec[self.observation_key] = Unbounded(
             shape=(*spec.shape[:-1], 2 * dim + self._action_reward_dim()),
             dtype=spec.dtype,
