@@ -138,12 +138,23 @@ def sac_actor(
     )
 
 
-def sac_qvalue(n_obs: int, n_act: int, *, num_cells: int, depth: int) -> ValueOperator:
+def sac_qvalue(
+    n_obs: int,
+    n_act: int,
+    *,
+    num_cells: int,
+    depth: int,
+    activation_class: type[nn.Module] = nn.Tanh,
+) -> ValueOperator:
     """TorchRL's SAC Q-value network: an MLP of ``(observation, action)``."""
-    return ValueOperator(
-        MLP(in_features=n_obs + n_act, out_features=1, depth=depth, num_cells=num_cells),
-        ["observation", "action"],
+    mlp = MLP(
+        in_features=n_obs + n_act,
+        out_features=1,
+        depth=depth,
+        num_cells=num_cells,
+        activation_class=activation_class,
     )
+    return ValueOperator(mlp, ["observation", "action"])
 
 
 def transition_batch(

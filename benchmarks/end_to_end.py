@@ -11,6 +11,7 @@ round 1 pays a cold compile and later rounds show what the FX-graph cache saves:
 
     python benchmarks/end_to_end.py --rounds 2
     python benchmarks/end_to_end.py --rounds 1 sequence=reversed_actuator   # any recipe override
+    python benchmarks/end_to_end.py --versus-sac   # default algo vs algo=sac, both compiled
 
 The run folders are under ``--runs`` (default ``benchmarks/runs/end_to_end``), replaced each time.
 """
@@ -62,7 +63,11 @@ def start(run_dir: Path, overrides: list[str], cache_dir: Path, log) -> subproce
 
 
 def run_round(index: int, args, cache_dir: Path) -> None:
-    variants = {"eager": args.overrides, "compiled": [*args.overrides, "compile.compile=true"]}
+    if args.versus_sac:  # both compiled: the default algo's cost per frame over SAC's
+        compiled = [*args.overrides, "compile.compile=true"]
+        variants = {"default": compiled, "sac": [*compiled, "algo=sac"]}
+    else:
+        variants = {"eager": args.overrides, "compiled": [*args.overrides, "compile.compile=true"]}
     procs, logs = {}, {}
     for name, overrides in variants.items():
         run_dir = args.runs / f"round{index}_{name}"
@@ -82,6 +87,9 @@ def run_round(index: int, args, cache_dir: Path) -> None:
     ]
     if failed:
         raise SystemExit(f"run failed: {', '.join(failed)}")
+    if args.versus_sac:
+        report_versus_sac(index, *(summary(procs[n][1], args.warm_frames) for n in variants))
+        return
     eager, comp = (summary(procs[name][1], args.warm_frames) for name in ("eager", "compiled"))
     whole_eager, whole_comp = process_s["eager"], process_s["compiled"]
     first, last = eager["frames"]
@@ -96,6 +104,18 @@ def run_round(index: int, args, cache_dir: Path) -> None:
     )
 
 
+def report_versus_sac(index: int, default: dict, sac: dict) -> None:
+    first, last = default["frames"]
+    print(
+        f"round {index}, both compiled: in the loop default {default['loop_s']:.0f} s, sac "
+        f"{sac['loop_s']:.0f} s -> {default['loop_s'] / sac['loop_s']:.2f}x per frame; frames "
+        f"{first}-{last}: {default['warm_s']:.0f} s vs {sac['warm_s']:.0f} s -> "
+        f"{default['warm_s'] / sac['warm_s']:.2f}x per frame after warm-up; average performance "
+        f"default {default['average_performance']:.3f}, sac {sac['average_performance']:.3f}",
+        flush=True,
+    )
+
+
 def main() -> None:
     parser = make_parser(__doc__, threads=False)
     parser.add_argument("--rounds", type=int, default=1)
@@ -104,6 +124,11 @@ def main() -> None:
     )
     parser.add_argument(
         "--cache-dir", type=Path, default=None, help="inductor cache (default: a new empty one)"
+    )
+    parser.add_argument(
+        "--versus-sac",
+        action="store_true",
+        help="instead: the default algo and algo=sac, both compiled (cost per frame over SAC's)",
     )
     parser.add_argument("--runs", type=Path, default=ROOT / "benchmarks" / "runs" / "end_to_end")
     parser.add_argument("overrides", nargs="*", help="recipe overrides for both runs")

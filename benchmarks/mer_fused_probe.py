@@ -25,6 +25,7 @@ from update_speed import Runner, make_soc, transition_batch
 
 from torchrl_options.objectives import MetaExperienceReplay
 from torchrl_options.objectives._mer_utils import global_norm
+from torchrl_options.objectives.update_step import with_training_passes
 
 warnings.filterwarnings("ignore", message="No target network updater")
 
@@ -51,7 +52,8 @@ class FusedInnerStepMER(MetaExperienceReplay):
                         p.copy_(torch.where(finite, p - scale * g, p))
                 return total.detach(), out.detach(), grads, finite
 
-            self._fused = torch.compile(step, **self.compile_kwargs)
+            # the joint-graph pass MER's own compiled loss gets (inductor only)
+            self._fused = torch.compile(step, **with_training_passes(self.compile_kwargs))
         return self._fused
 
     def _reptile_inner_batch(self, batch, memory, log) -> None:

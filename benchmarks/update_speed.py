@@ -6,7 +6,10 @@ One process, one thread, same widths (256 x 2), batch (256) and optimizer (Adam 
 ``UpdateStep``; MER variants: one meta-update with s=1, k=2). Rounds are interleaved so that
 machine drift hits every variant alike; the median round is reported, and the median of the
 per-round ratios (DESIGN.md §6). With ``--compile`` every variant also runs compiled
-(``torch.compile`` of the whole step; for MER, of the loss), compile time reported apart.
+(``torch.compile`` of the whole step; for MER, of the loss), compile time reported apart;
+``--without-relu-pass`` adds each variant compiled without ``ReluBackwardAsSign`` (the
+joint-graph pass ``UpdateStep`` and MER install), side by side. SAC's networks use ReLU, as
+the recipe's and the option networks do.
 
     python benchmarks/update_speed.py                    # eager: 5 rounds x 100 updates
     python benchmarks/update_speed.py --quick --compile  # 3 rounds x 20, eager and compiled
@@ -65,8 +68,10 @@ class DenseOptionActorNet(nn.Module):
 
 
 def make_sac(n_obs: int, n_act: int, width: int, depth: int) -> SACLoss:
-    actor = sac_actor(n_obs, Bounded(-1.0, 1.0, (n_act,)), num_cells=width, depth=depth)
-    qvalue = sac_qvalue(n_obs, n_act, num_cells=width, depth=depth)
+    # ReLU, as the recipe's SAC and every option network here (TorchRL's MLP default is Tanh)
+    mlp = {"num_cells": width, "depth": depth, "activation_class": nn.ReLU}
+    actor = sac_actor(n_obs, Bounded(-1.0, 1.0, (n_act,)), **mlp)
+    qvalue = sac_qvalue(n_obs, n_act, **mlp)
     return SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
 
 
@@ -166,6 +171,11 @@ def main() -> None:
         "--compile", action="store_true", help="also run each variant compiled (UpdateStep / MER)"
     )
     parser.add_argument("--only", default="", help="comma-separated variants, e.g. SAC,SOC+MoE")
+    parser.add_argument(
+        "--without-relu-pass",
+        action="store_true",
+        help="with --compile, also run each variant compiled without ReluBackwardAsSign",
+    )
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.updates = 3, 20
@@ -185,13 +195,17 @@ def main() -> None:
         "modular-sparse": (lambda: make_modular(n_obs, n_act, n_opt, w, "sparse"), batch_n, False),
     }
     names = [n for n in builders if not args.only or n in args.only.split(",")]
+    modes = {"": False}
+    if args.compile:
+        modes[" compiled"] = True
+        if args.without_relu_pass:  # the joint-graph pass turned off (see with_training_passes)
+            modes[" compiled-no-pass"] = {"options": {"joint_custom_pre_pass": None}}
     runners = {}
     for name in names:
         make, batch, mer = builders[name]
-        for compiled in (False, True) if args.compile else (False,):
+        for suffix, compiled in modes.items():
             torch.manual_seed(0)
-            label = f"{name}{' compiled' if compiled else ''}"
-            runners[label] = Runner(make().to(device), batch, compiled, mer)
+            runners[f"{name}{suffix}"] = Runner(make().to(device), batch, compiled, mer)
     for runner in runners.values():  # warm-up (allocator, vmap caches; compilation)
         runner.warmup(max(3, args.updates // 10))
     rates = {name: [] for name in runners}
@@ -207,7 +221,7 @@ def main() -> None:
     for name, value in median.items():
         compile_note = (
             f", warm-up incl. compile {runners[name].compile_seconds:.0f} s"
-            if name.endswith("compiled")
+            if "compiled" in name
             else ""
         )
         print(
@@ -223,6 +237,8 @@ def main() -> None:
     for name in rates:
         if name.endswith(" compiled") and name[: -len(" compiled")] in rates:
             print(f"ratio {name} / eager = {ratio(name, name[: -len(' compiled')])}")
+        if f"{name}-no-pass" in rates:
+            print(f"ratio {name} / {name}-no-pass = {ratio(name, name + '-no-pass')}")
     if base in rates:
         for name in rates:
             if name != base and name.endswith("compiled") == base.endswith("compiled"):

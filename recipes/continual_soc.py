@@ -77,6 +77,7 @@ from continual_soc_utils import (
     make_target_updater,
     make_updater,
     method_label,
+    package_versions,
     policy_compile_kwargs,
     record_episode_video,
     sequence_name,
@@ -447,6 +448,8 @@ def finish(
             # [frames, training-loop seconds] of each evaluation point (resumes included)
             "eval_wall_s": state["eval_wall_s"],
             "config": OmegaConf.to_container(cfg, resolve=True),
+            # physics and learning both depend on these: a seed replays only on the same ones
+            "versions": package_versions(),
             "plots": [
                 str(p.name)
                 for p in (matrix_png, curves_png, usage_png, *diagnostic_pngs)

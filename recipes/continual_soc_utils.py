@@ -12,10 +12,12 @@ import copy
 import dataclasses
 import functools
 import hashlib
+import importlib.metadata
 import json
 import logging
 import math
 import os
+import platform
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -840,6 +842,19 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, (np.floating, np.integer)):
         return _jsonable(value.item())
     return value
+
+
+def package_versions() -> dict[str, str | None]:
+    """Python's and the installed versions of the packages a run's numbers depend on (the
+    physics and the learning code), for ``results.json``: the same seed gives the same table
+    only on the same versions (a new MuJoCo release changes the trajectories)."""
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for name in ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
 
 
 def write_json(path: Path, payload: dict[str, Any]) -> None:

@@ -25,18 +25,17 @@ from torchrl_options.objectives import MetaExperienceReplay, UpdateStep, compile
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
 
-def _sac(width: int = 16) -> SACLoss:
+def _sac(width: int = 16, activation: type[nn.Module] = nn.Tanh) -> SACLoss:
     spec = Bounded(-1.0, 1.0, (1,))
+    mlp = {"num_cells": [width], "activation_class": activation}
     actor = ProbabilisticActor(
         TensorDictModule(
-            nn.Sequential(MLP(in_features=3, out_features=2, num_cells=[width]), NormalParamExtractor()),
+            nn.Sequential(MLP(in_features=3, out_features=2, **mlp), NormalParamExtractor()),
             ["observation"], ["loc", "scale"],
         ),
         in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal, return_log_prob=True,
     )  # fmt: skip
-    qvalue = ValueOperator(
-        MLP(in_features=4, out_features=1, num_cells=[width]), ["observation", "action"]
-    )
+    qvalue = ValueOperator(MLP(in_features=4, out_features=1, **mlp), ["observation", "action"])
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
     loss.make_value_estimator(gamma=0.9)
     return loss
@@ -134,8 +133,10 @@ def test_compiled_soc_step_matches_eager_aot_eager():
 
 @pytest.mark.slow
 def test_compiled_step_matches_eager_with_inductor():
+    # ReLU networks: the step's inductor graph carries ReluBackwardAsSign's rewrite
     torch.manual_seed(0)
-    _run_and_compare(_sac(width=8), [_sac_batch(b=16, seed=s) for s in range(2)], True)
+    loss = _sac(width=8, activation=nn.ReLU)
+    _run_and_compare(loss, [_sac_batch(b=16, seed=s) for s in range(2)], True)
 
 
 def test_mer_with_a_compiled_loss_matches_eager():

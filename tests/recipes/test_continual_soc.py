@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -66,6 +67,8 @@ def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
     }
     on_disk = json.loads((run_dir / "results.json").read_text())
     assert on_disk["R"] == results["R"] and on_disk["seed"] == 0
+    assert on_disk["versions"]["mujoco"] == mujoco.__version__  # what the physics ran on
+    assert on_disk["versions"]["torch"] == torch.__version__
     for png in ("performance_matrix.png", "learning_curves.png"):
         assert (run_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (wandb_run,) = find_offline_runs(run_dir / "wandb")

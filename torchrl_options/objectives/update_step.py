@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import TargetNetUpdater
 
+from torchrl_options.objectives._compile_passes import ReluBackwardAsSign
 from torchrl_options.objectives._mer_utils import global_norm
 
 logger = logging.getLogger(__name__)
@@ -43,7 +44,35 @@ def compile_loss_function(
     lazy = getattr(loss_module, "_value_estimator", True) is None
     if lazy and getattr(loss_module, "default_value_estimator", None) is not None:
         loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
-    return torch.compile(fn, **kwargs)
+    return torch.compile(fn, **with_training_passes(kwargs))
+
+
+def with_training_passes(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``torch.compile`` kwargs with :class:`ReluBackwardAsSign` as inductor's joint-graph pass.
+
+    Only for the inductor backend (the default) and only where the caller set no
+    ``joint_custom_pre_pass`` of their own (``options={"joint_custom_pre_pass": None}`` turns
+    the pass off). ``torch.compile`` takes ``mode`` or ``options``, not both: a ``mode`` is
+    replaced by the inductor options it stands for (``torch._inductor.list_mode_options``).
+
+    Examples:
+        >>> sorted(with_training_passes({})["options"])
+        ['joint_custom_pre_pass']
+        >>> with_training_passes({"backend": "aot_eager"})
+        {'backend': 'aot_eager'}
+    """
+    if kwargs.get("backend", "inductor") != "inductor":
+        return kwargs
+    options = dict(kwargs.get("options") or {})
+    if "joint_custom_pre_pass" in options:
+        return kwargs
+    kwargs = dict(kwargs)
+    mode = kwargs.pop("mode", None)
+    if mode not in (None, "default"):
+        options = {**torch._inductor.list_mode_options(mode, kwargs.get("dynamic")), **options}
+    options["joint_custom_pre_pass"] = ReluBackwardAsSign()
+    kwargs["options"] = options
+    return kwargs
 
 
 def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
