@@ -11,8 +11,9 @@ Frames/s, one process, measured side by side (absolute numbers drift on shared m
   ``OptionSelector``, MoE intra-option actor with ``num_options`` gates over ``K`` experts,
   top-``k``) over the option env;
 * with ``--compile``, the option policy and the SAC actor compiled by the ``Collector``
-  (``compile_policy=True``: ``torch.compile`` of the policy; the first batch, which compiles,
-  is timed apart).
+  (``compile_policy=True``: ``torch.compile`` of the policy), and the option policy as the
+  recipe compiles it (``CompiledPolicy``: compiled on its ``in_keys`` only); the first batch,
+  which compiles, is timed apart.
 
 Usage::
 
@@ -52,7 +53,7 @@ from torchrl.envs import (  # noqa: E402
 )
 
 from torchrl_options.envs import make_option_env  # noqa: E402
-from torchrl_options.modules import make_option_agent  # noqa: E402
+from torchrl_options.modules import CompiledPolicy, make_option_agent  # noqa: E402
 
 # Process CPU time, not wall time: one thread, no waiting on I/O, so CPU time is the cost of
 # a frame and is much less disturbed than wall time by other jobs on a shared machine.
@@ -202,25 +203,32 @@ def main() -> None:
         num_cells=args.num_cells,
         env=specs,
     )
-    collected = [  # (label, env, policy, compiled by the Collector)
-        ("SAC actor, plain env", plain_env, sac, False),
-        ("SAC actor, option env", option_env, sac, False),
-        ("option policy", option_env, agent.policy, False),
+    collected = [  # (label, env, policy, compiled by the Collector, compiled at all)
+        ("SAC actor, plain env", plain_env, sac, False, False),
+        ("SAC actor, option env", option_env, sac, False, False),
+        ("option policy", option_env, agent.policy, False, False),
     ]
     if args.compile:  # the first compiled batch (the warm-up one) pays the compilation: timed apart
         collected += [
-            ("SAC actor, compiled", plain_env, sac, True),
-            ("option policy, compiled", option_env, agent.policy, True),
+            ("SAC actor, compiled", plain_env, sac, True, True),
+            ("option policy, compiled", option_env, agent.policy, True, True),
+            (
+                "option policy, CompiledPolicy",
+                option_env,
+                CompiledPolicy(agent.policy),
+                False,
+                True,
+            ),
         ]
     runs = {"raw dm_control": lambda: raw_dm_control(args.frames, args.num_envs)}
-    for label, make_env, policy, compiled in collected:
+    for label, make_env, policy, by_collector, compiled in collected:
         runs[label] = functools.partial(
             collector_fps,
             make_env,
             policy,
             args.frames,
             args.frames_per_batch,
-            compiled,
+            by_collector,
             label if compiled else None,
         )
     best = dict.fromkeys(runs, 0.0)

@@ -78,8 +78,8 @@ from continual_soc_utils import (
     make_updater,
     method_label,
     package_versions,
-    policy_compile_kwargs,
     record_episode_video,
+    rollout_policy,
     sequence_name,
     summary_table,
     task_names,
@@ -187,9 +187,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     run_logger = RunLogger(cfg, run_dir, wandb_id=state["wandb_id"])
     state["wandb_id"] = run_logger.wandb_id
 
-    collector = make_collector(
-        cfg, agent.policy, start_frames=state["frames"], total_frames=total_frames
-    )
+    # compile.compile: collection and evaluation run one CompiledPolicy (a graph per
+    # exploration mode: random to collect, deterministic to evaluate)
+    policy = rollout_policy(cfg, agent.policy)
+    collector = make_collector(cfg, policy, start_frames=state["frames"], total_frames=total_frames)
     if checkpoint is not None:
         if "collector" in checkpoint:
             # the episode in progress, its physics and the envs' random streams: the resumed
@@ -201,10 +202,6 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 "it in their workers), so new episodes start from new random streams"
             )
         set_rng_states(checkpoint["rng"])  # last: building the collector and envs draws from it
-    # compile.compile: evaluation runs the policy compiled too (its deterministic mode is a
-    # second graph; the collector compiles its own copy of the call)
-    compiled = policy_compile_kwargs(cfg)
-    eval_policy = agent.policy if compiled is None else torch.compile(agent.policy, **compiled)
     progress = tqdm.tqdm(
         total=total_frames,
         initial=state["frames"],
@@ -220,7 +217,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         at_task_end = frames > 0 and frames % frames_per_task == 0
         seen = task_of(frames) + 1 if frames > 0 else 0
         names = tasks if (at_task_end or frames == 0) else tasks[: min(seen + 1, len(tasks))]
-        returns = evaluate(eval_policy, eval_env, cfg, names)
+        returns = evaluate(policy, eval_env, cfg, names)
         for name, value in returns.items():
             state["curves"][name].append([frames, float(value)])
         state["eval_wall_s"].append([frames, loop_seconds()])

@@ -35,7 +35,7 @@ from continual_soc_schema import (
 )
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -58,6 +58,7 @@ from torchrl_options.envs import (
 from torchrl_options.envs.access import unwrap_env
 from torchrl_options.evaluation.option_stats import option_log_dict
 from torchrl_options.modules import (
+    CompiledPolicy,
     LeadingFeatures,
     OptionSelector,
     make_intra_option_critic,
@@ -402,6 +403,16 @@ def policy_compile_kwargs(cfg: DictConfig) -> dict | None:
     return compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
 
 
+def rollout_policy(cfg: DictConfig, policy: TensorDictModuleBase) -> TensorDictModuleBase:
+    """The policy that collection and evaluation run: ``policy`` itself, or with
+    ``compile.compile=true`` a :class:`CompiledPolicy` over it. Not TorchRL's
+    ``Collector(compile_policy=...)``: that one compiles on the collector's carrier, whose key
+    set changes over the first steps, and compiled four graphs of the option policy (about 20 s
+    of a cold start); ``CompiledPolicy`` compiles one per exploration mode."""
+    compiled = policy_compile_kwargs(cfg)
+    return policy if compiled is None else CompiledPolicy(policy, compile=compiled)
+
+
 def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, total_frames: int):
     """A TorchRL collector over the remaining frames of the continual schedule.
 
@@ -473,12 +484,11 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
         "policy_device": device,
         "storing_device": device,
     }
-    # compile.compile: the collector compiles its policy too (torchrl's compile_policy); at batch
-    # 1 the compiled graph replaces tensordict's per-module bookkeeping (benchmarks/collect.py).
-    compiled = policy_compile_kwargs(cfg)
+    # compile.compile: the caller passes rollout_policy(cfg, ...), a CompiledPolicy; at batch 1
+    # the compiled graph replaces tensordict's per-module bookkeeping (benchmarks/collect.py).
     if workers == 1:
-        return Collector(factories[0](), policy, compile_policy=compiled, **common, **devices)
-    return MultiSyncCollector(factories, policy, compile_policy=compiled, **common, **devices)
+        return Collector(factories[0](), policy, **common, **devices)
+    return MultiSyncCollector(factories, policy, **common, **devices)
 
 
 def collector_checkpoint(collector: Any) -> dict[str, Any]:

@@ -232,3 +232,37 @@ def test_compiled_mer_builds_the_lazy_value_estimator_at_construction():
     eager = _lazy_sac()
     MetaExperienceReplay(eager, memory, inner_lr=1e-2)
     assert eager._value_estimator is None  # eager: left to TorchRL's first call
+
+
+@pytest.mark.parametrize("difference", ["device", "names"])
+def test_compiled_mer_compiles_the_loss_once_for_current_and_memory_batches(difference):
+    # A collector's batch is named ["time"], a storage's sample is not and says device="cpu"
+    # where a batch built by hand says None, and the buffer adds its own keys: unless MER gives
+    # the compiled loss one key set, device and names, dynamo guards on them and compiles the
+    # loss twice (twice the warm-up; every later call checks two cache entries).
+    torch.manual_seed(0)
+    loss = make_loss(hidden=8, epsilon=0.1)
+    loss.make_value_estimator(gamma=0.9)
+    memory = TensorDictReplayBuffer(storage=LazyTensorStorage(64), sampler=RandomSampler())
+    memory.extend(make_batch(batch=32, seed=9))
+    sample = memory.sample(16)
+    assert sample.device == torch.device("cpu") and sample.names == [None]
+    assert "index" in sample.keys()
+    mer = MetaExperienceReplay(
+        loss, memory, inner_lr=1e-2, memory_batch_size=16, extend_buffer=False,
+        compile={"backend": "eager"}, generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    current = make_batch(batch=16, seed=1)  # device None, no names
+    if difference == "names":
+        current = current.to("cpu")
+        current.names = ["time"]
+    names = list(current.names)
+    torch._dynamo.reset()
+    try:
+        with torch._dynamo.config.patch(error_on_recompile=True):
+            for _ in range(2):
+                out = mer.update(current.clone())
+    finally:
+        torch._dynamo.reset()
+    assert torch.isfinite(out["current_loss"])
+    assert current.names == names and current["next"].names == names  # the caller's own

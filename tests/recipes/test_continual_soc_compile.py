@@ -56,15 +56,21 @@ def test_compile_key_reaches_the_updater(utils, schema, algo, compiled):
 
 @pytest.mark.parametrize("compiled", [False, True])
 def test_compile_key_compiles_the_collection_policy(utils, schema, compiled):
+    from torchrl_options.modules import CompiledPolicy
+
     u = utils
     cfg = _compose(["algo=soc_moe", f"compile.compile={str(compiled).lower()}", *TINY])
     agent = _agent(u, schema, cfg)
-    collector = u.make_collector(cfg, agent.policy, start_frames=0, total_frames=100)
+    policy = u.rollout_policy(cfg, agent.policy)
+    # compiled: one CompiledPolicy for collection and evaluation (dynamo compiles at the first
+    # call, so this test does not pay the compilation); eager: the policy itself
+    assert isinstance(policy, CompiledPolicy) == compiled
+    assert (policy is agent.policy) == (not compiled)
+    if compiled:
+        assert policy.policy is agent.policy
+    collector = u.make_collector(cfg, policy, start_frames=0, total_frames=100)
     try:
-        # torchrl's own switch: the Collector wraps its policy in torch.compile (dynamo compiles
-        # at the first call, so this test does not pay the compilation)
-        assert collector.compiled_policy == compiled
-        wrapped = collector._wrapped_policy  # torchrl's compile_with_warmup wrapper when compiled
-        assert (wrapped is not collector._wrapped_policy_uncompiled) == compiled
+        assert not collector.compiled_policy  # not torchrl's compile_policy: see rollout_policy
+        assert collector._wrapped_policy is policy
     finally:
         collector.shutdown()

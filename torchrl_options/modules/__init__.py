@@ -5,6 +5,7 @@ banks, gates, per-option networks, head networks, the modular network, ``epsilon
 ...) are imported from their submodules.
 """
 
+from torchrl_options.modules.compiled_policy import CompiledPolicy
 from torchrl_options.modules.heads import (
     make_intra_option_critic,
     make_option_value_critic,
@@ -41,4 +42,5 @@ __all__ = [
     "OptionPolicy",
     "make_option_agent",
     "make_option_policy",
+    "CompiledPolicy",
 ]

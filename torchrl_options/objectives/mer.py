@@ -15,6 +15,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import ReplayBuffer
 
+from torchrl_options._compile import uniform_tensordict
 from torchrl_options._specs import check_positive_int
 from torchrl_options.objectives._mer_utils import (
     MetaOptimizerFactory,
@@ -272,10 +273,8 @@ class MetaExperienceReplay:
     def _loss(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         # A shallow copy: losses may write keys into their input, and the current batch
         # is reused for every inner batch and finally stored in the buffer.
-        if self._loss_call is not self.loss_module and self._loss_in_keys is not None:
-            # compiled: one key set for current and memory batches (a replay buffer adds
-            # its own keys), else dynamo guards on the key count and compiles twice
-            batch = batch.select(*self._loss_in_keys, strict=False)
+        if self._loss_call is not self.loss_module:
+            batch = uniform_tensordict(batch, self._loss_in_keys)
         else:
             batch = batch.copy()
         out = self._loss_call(batch)

@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import TargetNetUpdater
 
+from torchrl_options._compile import compile_kwargs
 from torchrl_options.objectives._compile_passes import ReluBackwardAsSign
 from torchrl_options.objectives._mer_utils import global_norm
 
@@ -72,35 +73,6 @@ def with_training_passes(kwargs: dict[str, Any]) -> dict[str, Any]:
         options = {**torch._inductor.list_mode_options(mode, kwargs.get("dynamic")), **options}
     options["joint_custom_pre_pass"] = ReluBackwardAsSign()
     kwargs["options"] = options
-    return kwargs
-
-
-def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
-    """``torch.compile`` keyword arguments from a ``compile`` switch, or ``None`` when off.
-
-    ``compile`` is ``False`` (eager), ``True`` (``torch.compile`` defaults, inductor) or a dict
-    of ``torch.compile`` keyword arguments (e.g. ``{"backend": "aot_eager"}``); ``mode`` is
-    ``torch.compile``'s ``mode`` (``None``/``"default"``, ``"reduce-overhead"``,
-    ``"max-autotune"``...).
-
-    Examples:
-        >>> compile_kwargs(False) is None
-        True
-        >>> compile_kwargs(True, mode="max-autotune")
-        {'mode': 'max-autotune'}
-    """
-    if compile is False or compile is None:
-        return None
-    if compile is True:
-        kwargs: dict[str, Any] = {}
-    elif isinstance(compile, dict):
-        kwargs = dict(compile)
-    else:
-        raise ValueError(
-            f"compile must be a bool or a dict of torch.compile kwargs, got {compile!r}."
-        )
-    if mode not in (None, "default"):
-        kwargs["mode"] = mode
     return kwargs
 
 
