@@ -425,6 +425,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
 
     workers = int(cfg.collector.num_workers)
     remaining = total_frames - start_frames
+    plain = policy.policy if isinstance(policy, CompiledPolicy) else policy  # for other processes
     frames_per_batch = int(cfg.collector.frames_per_batch)
     factories = [
         functools.partial(
@@ -458,7 +459,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
         gpus = 1.0 / workers if learner_device(cfg).type == "cuda" else 0
         collector = RayCollector(
             factories,
-            policy,
+            plain,
             num_collectors=workers,
             sync=True,
             ray_init_config=ray_init,
@@ -473,7 +474,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
         # launcher "mp": processes on this machine over torch.distributed (gloo); "submitit":
         # SLURM jobs across machines (submitit: pip install -e ".[slurm]").
         return DistributedCollector(
-            factories, policy, launcher=str(cfg.collector.launcher), sync=True, **common
+            factories, plain, launcher=str(cfg.collector.launcher), sync=True, **common
         )
     # env, policy and collected batches all on cfg.device (the env is built there too), so the
     # collector neither copies the policy nor casts data between steps.
@@ -486,9 +487,13 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     }
     # compile.compile: the caller passes rollout_policy(cfg, ...), a CompiledPolicy; at batch 1
     # the compiled graph replaces tensordict's per-module bookkeeping (benchmarks/collect.py).
+    # Worker processes get the policy itself and compile it there with torchrl's compile_policy
+    # (the CompiledPolicy path is the measured one, in this process).
     if workers == 1:
         return Collector(factories[0](), policy, **common, **devices)
-    return MultiSyncCollector(factories, policy, **common, **devices)
+    return MultiSyncCollector(
+        factories, plain, compile_policy=policy_compile_kwargs(cfg), **common, **devices
+    )
 
 
 def collector_checkpoint(collector: Any) -> dict[str, Any]:

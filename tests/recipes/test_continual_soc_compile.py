@@ -74,3 +74,18 @@ def test_compile_key_compiles_the_collection_policy(utils, schema, compiled):
         assert collector._wrapped_policy is policy
     finally:
         collector.shutdown()
+
+
+def test_worker_processes_get_the_policy_itself_compiled_by_torchrl(utils, schema):
+    # a MultiSyncCollector's workers compile the plain policy themselves (torchrl's
+    # compile_policy, dynamo at their first call); only this process runs the CompiledPolicy
+    u = utils
+    cfg = _compose(["algo=soc_moe", "compile.compile=true", "collector.num_workers=2", *TINY])
+    agent = _agent(u, schema, cfg)
+    policy = u.rollout_policy(cfg, agent.policy)
+    collector = u.make_collector(cfg, policy, start_frames=0, total_frames=100)
+    try:
+        assert collector.compiled_policy
+        assert collector.policy is agent.policy
+    finally:
+        collector.shutdown()
