@@ -123,10 +123,8 @@ class ReluBackwardAsSign(CustomGraphPass):
             zero = node.args[1] if mask is not None else None
             node.replace_all_uses_with(product)
             graph.erase_node(node)
-            for unused in (
-                mask,
-                zero,
-            ):  # the bool mask and where's zero, if nothing else reads them
+            # the bool mask and where's zero, if nothing else reads them
+            for unused in (mask, zero):
                 if isinstance(unused, fx.Node) and not unused.users:
                     graph.erase_node(unused)
             rewritten += 1
