@@ -12,7 +12,9 @@ A method is named as the recipe names it in ``results.json`` (``method``): an al
 ``+``-joined protocol changes: ``modular``, ``perfect_memory``, ``reservoir``, ``oracle``
 (observable mode), ``context`` (transition context), ``state_only_actor`` (the context hidden
 from the actor), ``reset_optimizer``, ``reset_alpha``, ``reset_exploration`` — e.g. ``sac+perfect_memory``.
-Two jobs with one torch thread each use both cores of a 2-core machine.
+Two jobs with one torch thread each use both cores of a 2-core machine. Runs are eager
+(``compile.compile=false``, as the README's seeded tables were made) unless the overrides say
+``compile.compile=true``: about 1.7x faster, other random trajectories.
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ from pathlib import Path
 
 from _common import RECIPE, ROOT, make_parser, one_thread_env
 
+# Sweeps run eager, whatever the yaml's default, unless an override says compile.compile=true
+# (the last value wins): the README's seeded tables were run eager, and a compiled run samples
+# other random numbers.
+EAGER = ["compile.compile=false"]
 DEFAULT_METHODS = ["sac", "sac+perfect_memory", "sac+reservoir", "sac_mer", "soc", "soc_moe",
                    "soc_moe_mer"]  # fmt: skip
 SUFFIXES = {
@@ -61,7 +67,7 @@ def run_one(sequence: str, method: str, seed: int, extra: list[str], runs: Path,
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(RECIPE), f"sequence={sequence}", f"seed={seed}",
            *method_overrides(method), f"hydra.run.dir={run_dir}", "resume=true",
-           "logger.backend=csv", *extra]  # fmt: skip
+           "logger.backend=csv", *EAGER, *extra]  # fmt: skip
     env = one_thread_env()
     started = time.time()
     with open(run_dir / "sweep.log", "a") as out:

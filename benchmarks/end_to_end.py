@@ -1,7 +1,8 @@
 """The default recipe end to end, eager vs ``compile.compile=true``, side by side (issue 13).
 
 Each round runs ``recipes/continual_soc.py`` twice at once, one torch thread each (both cores of
-a 2-core machine): as given, and with ``compile.compile=true``. It prints each run's time in the
+a 2-core machine): with ``compile.compile=false`` and with ``compile.compile=true``, whatever
+the yaml's default. It prints each run's time in the
 training loop (``results.json``'s ``wall_time_s``: compile time included) and their ratio, the
 same for the whole processes (start-up, imports and the final plots included), the
 ratio after warm-up (between the evaluations at ``--warm-frames`` and the last one, from
@@ -67,7 +68,10 @@ def run_round(index: int, args, cache_dir: Path) -> None:
         compiled = [*args.overrides, "compile.compile=true"]
         variants = {"default": compiled, "sac": [*compiled, "algo=sac"]}
     else:
-        variants = {"eager": args.overrides, "compiled": [*args.overrides, "compile.compile=true"]}
+        variants = {
+            "eager": ["compile.compile=false", *args.overrides],
+            "compiled": [*args.overrides, "compile.compile=true"],
+        }
     procs, logs = {}, {}
     for name, overrides in variants.items():
         run_dir = args.runs / f"round{index}_{name}"

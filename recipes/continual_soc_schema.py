@@ -511,13 +511,7 @@ def validate_config(cfg: DictConfig) -> DictConfig:
             f"env.frames_per_task={cfg.env.frames_per_task} must be a multiple of collector.frames_per_batch="
             f"{per_batch}, itself a multiple of collector.num_workers={workers}"
         )
-    if cfg.compile.cudagraphs and (
-        torch.device(str(cfg.device)).type != "cuda" or uses_mer(cfg.algo)
-    ):
-        raise ConfigError(
-            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
-            f"got device={cfg.device} algo={cfg.algo}"
-        )
+    _check_compile(cfg)
     model = cfg.model
     if uses_moe(cfg) and model.gate != "softmax" and model.k > model.num_experts:
         raise ConfigError(
@@ -551,6 +545,28 @@ def _check_device(value: Any) -> None:
             )
     elif device.type == "mps" and not torch.backends.mps.is_available():
         raise ConfigError(f"device={value} but MPS is not available; use device=cpu")
+
+
+def _check_compile(cfg: DictConfig) -> None:
+    device = torch.device(str(cfg.device))
+    if cfg.compile.cudagraphs and (device.type != "cuda" or uses_mer(cfg.algo)):
+        raise ConfigError(
+            f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
+            f"got device={cfg.device} algo={cfg.algo}"
+        )
+    if cfg.compile.compile and device.type == "cpu":
+        # inductor builds its CPU kernels with a C++ compiler: without one the first update
+        # would fail minutes into the run, after the random frames
+        from torch._inductor import cpp_builder, exc
+
+        try:
+            cpp_builder.get_cpp_compiler()
+        except exc.InvalidCxxCompiler:
+            raise ConfigError(
+                "compile.compile=true on device=cpu needs a C++ compiler for torch.compile "
+                "(inductor runs $CXX, else g++; clang++ on macOS) and found none: install one "
+                "(e.g. apt install g++) or pass compile.compile=false"
+            ) from None
 
 
 def _check_tasks(cfg: DictConfig) -> list[str]:

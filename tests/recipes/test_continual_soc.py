@@ -28,6 +28,11 @@ from torchrl_options.checkpoint import load_checkpoint
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 SCRIPT = RECIPES / "continual_soc.py"
 
+# The tests run the recipe eager whatever the yaml's default: compiling costs tens of seconds
+# per graph on a CPU. The tests about compiling pass compile.compile=true after this (the last
+# value of a key wins).
+EAGER = ["compile.compile=false"]
+
 TASKS = "[cartpole-balance,cartpole-swingup]"
 # a tiny budget for any task list; TINY adds the default two tasks
 TINY_BUDGET = [
@@ -53,7 +58,7 @@ def _compose(overrides: list[str]):
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose("continual_soc", overrides=overrides)
+        return compose("continual_soc", overrides=[*EAGER, *overrides])
 
 
 def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
@@ -155,7 +160,11 @@ def test_each_algo_runs_end_to_end_and_logs_to_wandb(recipe, tmp_path, algo, ext
 def _run(args: list[str], **kwargs) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
     return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, env=env, **kwargs
+        [sys.executable, str(SCRIPT), *EAGER, *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        **kwargs,
     )
 
 
@@ -199,7 +208,7 @@ def test_sigkill_then_resume_completes_with_the_checkpointed_buffer(recipe, tmp_
         "logger.backend=csv",
     ]
     child = subprocess.Popen(
-        [sys.executable, str(SCRIPT), *args],
+        [sys.executable, str(SCRIPT), *EAGER, *args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "WANDB_MODE": "offline"},

@@ -89,3 +89,15 @@ def test_worker_processes_get_the_policy_itself_compiled_by_torchrl(utils, schem
         assert collector.policy is agent.policy
     finally:
         collector.shutdown()
+
+
+def test_compiling_on_a_cpu_without_a_cpp_compiler_is_refused_up_front(schema):
+    from torch._inductor import config as inductor_config
+
+    # inductor finds no compiler (its search list names one that does not exist): the config
+    # check says so before training, instead of the first update failing after the random frames
+    with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler",)}):
+        with pytest.raises(schema.ConfigError, match="needs a C\\+\\+ compiler.*compile=false"):
+            schema.validate_config(_compose([*TINY, "compile.compile=true", "device=cpu"]))
+        schema.validate_config(_compose([*TINY, "compile.compile=false"]))  # eager needs none
+    schema.validate_config(_compose([*TINY, "compile.compile=true"]))  # g++ is on this machine

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from tests.recipes.conftest import _from_recipes
-from tests.recipes.test_continual_soc import SCRIPT, _compose
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, _compose
 
 RECIPES_CONFIG = SCRIPT.parent / "config"
 
@@ -220,7 +220,7 @@ def _run(tmp_path, override: str) -> subprocess.CompletedProcess:
     env.pop("HYDRA_FULL_ERROR", None)
     args = [f"hydra.run.dir={tmp_path}", f"run_dir={tmp_path}", override]
     return subprocess.run(
-        [sys.executable, str(SCRIPT), *args],
+        [sys.executable, str(SCRIPT), *EAGER, *args],
         capture_output=True,
         text=True,
         env=env,

@@ -12,6 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
+# tests run the recipe eager whatever the default (see tests/recipes/test_continual_soc.py)
+EAGER = ["compile.compile=false"]
+
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 SCRIPT = RECIPES / "continual_soc.py"
 
@@ -32,7 +35,7 @@ def _compose(overrides: list[str]):
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose("continual_soc", overrides=overrides)
+        return compose("continual_soc", overrides=[*EAGER, *overrides])
 
 
 def _off_device(named_tensors, device: torch.device) -> list[str]:
@@ -119,7 +122,7 @@ def test_unavailable_device_is_a_config_error(schema, device, message):
 def test_unavailable_cuda_on_the_command_line_is_one_line_error_with_exit_code_2(tmp_path):
     env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), f"run_dir={tmp_path}", "device=cuda"],
+        [sys.executable, str(SCRIPT), *EAGER, f"run_dir={tmp_path}", "device=cuda"],
         capture_output=True,
         text=True,
         env=env,

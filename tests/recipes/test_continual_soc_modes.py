@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.recipes.test_continual_soc import SCRIPT, TINY_BUDGET, _compose
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, TINY_BUDGET, _compose
 from tests.wandb_offline import find_offline_runs, read_offline_history
 from torchrl_options.envs import env_mode_names, make_hidden_mode_env
 
@@ -62,7 +62,15 @@ def test_every_mode_kind_runs_through_the_cli_under_its_own_name(tmp_path, kind)
     algo = "sac" if kind == "physics" else "soc_moe_mer"
     env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true", "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), f"algo={algo}", f"run_dir={run_dir}", *TINY, override],
+        [
+            sys.executable,
+            str(SCRIPT),
+            *EAGER,
+            f"algo={algo}",
+            f"run_dir={run_dir}",
+            *TINY,
+            override,
+        ],
         capture_output=True,
         text=True,
         env=env,

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torchrl.envs import Transform
 
-from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, TINY, _compose
 
 
 class PoisonReward(Transform):
@@ -73,7 +73,7 @@ def test_consecutive_non_finite_updates_stop_the_run_with_one_error_line(tmp_pat
         "env.tasks=[cartpole-balance]", "logger.backend=none", f"hydra.run.dir={tmp_path}",
     ]  # fmt: skip
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300,
+        [sys.executable, str(SCRIPT), *EAGER, *args], capture_output=True, text=True, timeout=300,
         cwd=tmp_path,
     )  # fmt: skip
     assert out.returncode == 1, out.stderr[-2000:]

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.recipes.test_continual_soc import SCRIPT, TINY, _compose
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, TINY, _compose
 
 SMALL = [
     *TINY,
@@ -71,7 +71,7 @@ def test_a_damaged_checkpoint_on_resume_is_one_error_line_naming_it(finished_run
         data[i] ^= 0xFF
     ckpt.write_bytes(bytes(data))
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), f"run_dir={run_dir}", "resume=true", *SMALL],
+        [sys.executable, str(SCRIPT), *EAGER, f"run_dir={run_dir}", "resume=true", *SMALL],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert out.returncode == 1, out.stderr[-2000:]

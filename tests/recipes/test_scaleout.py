@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.recipes.test_continual_soc import SCRIPT, _compose
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, _compose
 from tests.recipes.test_continual_soc import TINY as RECIPE_TINY
 
 RESULT_KEYS = {"R", "R_raw", "metrics", "algo", "seed", "tasks", "frames", "config", "curves"}
@@ -79,7 +79,7 @@ def test_submitit_local_multirun_writes_one_run_dir_per_job(tmp_path):
         "logger.backend=none",
     ]
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), *args],
+        [sys.executable, str(SCRIPT), *EAGER, *args],
         capture_output=True,
         text=True,
         env=env,

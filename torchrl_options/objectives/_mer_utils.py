@@ -18,6 +18,7 @@ __all__ = [
     "check_arguments",
     "build_meta_optimizer",
     "MetaOptimizerFactory",
+    "flatten",
     "flat_dot",
     "global_norm",
     "cosine",
@@ -33,16 +34,28 @@ def global_norm(tensors: list[torch.Tensor]) -> torch.Tensor:
     return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(tensors)))
 
 
+def flatten(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """The tensors of a list as one flat vector (one copy; differentiable)."""
+    return torch.cat([t.reshape(-1) for t in tensors])
+
+
 def flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    """Dot product of two parameter-shaped lists of tensors, as if each were flattened."""
-    return sum((x * y).sum() for x, y in zip(a, b))
+    """Dot product of two parameter-shaped lists of tensors, as if each were flattened.
+
+    One concatenation per list and one ``dot``: a sum of per-tensor products is two ops per
+    tensor, about three times slower for the ~25 tensors of the recipe's losses.
+    """
+    return torch.dot(flatten(a), flatten(b))
 
 
 def cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
     """Cosine similarity of two parameter-shaped lists of tensors."""
-    dot = flat_dot(a, b)
-    norm = (flat_dot(a, a) * flat_dot(b, b)).sqrt()
-    return dot / norm.clamp_min(1e-12)
+    return _flat_cosine(flatten(a), flatten(b))
+
+
+def _flat_cosine(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    norm = torch.linalg.vector_norm(x) * torch.linalg.vector_norm(y)
+    return torch.dot(x, y) / norm.clamp_min(1e-12)
 
 
 def _check(condition: bool, name: str, accepted: str, value: object) -> None:
@@ -183,8 +196,9 @@ class UpdateLog:
                 self.sums[key] = self.sums[key] + value if key in self.sums else value
 
     def add_alignment(self, current: list[torch.Tensor], memory: list[torch.Tensor]) -> None:
-        self.cosines.append(cosine(current, memory).detach())
-        self.dots.append(flat_dot(current, memory).detach())
+        x, y = flatten(current).detach(), flatten(memory).detach()  # each list flattened once
+        self.cosines.append(_flat_cosine(x, y))
+        self.dots.append(torch.dot(x, y))
 
     def result(self, step_norm: torch.Tensor) -> TensorDictBase:
         def mean(values: list[torch.Tensor]) -> torch.Tensor:
