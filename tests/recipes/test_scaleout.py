@@ -79,7 +79,7 @@ def test_submitit_local_multirun_writes_one_run_dir_per_job(tmp_path):
         "logger.backend=none",
     ]
     out = subprocess.run(
-        [sys.executable, str(SCRIPT), *EAGER, *args],
+        [sys.executable, str(SCRIPT), *args, *EAGER],  # EAGER after -m: flags come first
         capture_output=True,
         text=True,
         env=env,
