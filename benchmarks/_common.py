@@ -20,6 +20,7 @@ from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 __all__ = [
+    "EAGER",
     "RECIPE",
     "ROOT",
     "format_ratios",
@@ -35,6 +36,8 @@ __all__ = [
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository
 RECIPE = ROOT / "recipes" / "continual_soc.py"  # what the sweep and end-to-end scripts run
+# Their eager runs name it, whatever the yaml's default (a later compile.compile=true wins)
+EAGER = ["compile.compile=false"]
 
 
 def one_thread_env(**extra: str) -> dict[str, str]:

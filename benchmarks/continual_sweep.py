@@ -27,12 +27,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import RECIPE, ROOT, make_parser, one_thread_env
+from _common import EAGER, RECIPE, ROOT, make_parser, one_thread_env
 
-# Sweeps run eager, whatever the yaml's default, unless an override says compile.compile=true
-# (the last value wins): the README's seeded tables were run eager, and a compiled run samples
-# other random numbers.
-EAGER = ["compile.compile=false"]
 DEFAULT_METHODS = ["sac", "sac+perfect_memory", "sac+reservoir", "sac_mer", "soc", "soc_moe",
                    "soc_moe_mer"]  # fmt: skip
 SUFFIXES = {
@@ -65,6 +61,8 @@ def run_one(sequence: str, method: str, seed: int, extra: list[str], runs: Path,
     if target.exists():
         return method, seed, "done before", 0.0
     run_dir.mkdir(parents=True, exist_ok=True)
+    # eager unless extra says compile.compile=true: the README's seeded tables were run eager,
+    # and a compiled run samples other random numbers
     cmd = [sys.executable, str(RECIPE), f"sequence={sequence}", f"seed={seed}",
            *method_overrides(method), f"hydra.run.dir={run_dir}", "resume=true",
            "logger.backend=csv", *EAGER, *extra]  # fmt: skip

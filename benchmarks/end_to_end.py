@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import RECIPE, ROOT, make_parser, one_thread_env
+from _common import EAGER, RECIPE, ROOT, make_parser, one_thread_env
 
 
 def after_warm_up(eval_wall_s: list[list[float]], warm_frames: int) -> tuple[int, int, float]:
@@ -69,7 +69,7 @@ def run_round(index: int, args, cache_dir: Path) -> None:
         variants = {"default": compiled, "sac": [*compiled, "algo=sac"]}
     else:
         variants = {
-            "eager": ["compile.compile=false", *args.overrides],
+            "eager": [*EAGER, *args.overrides],
             "compiled": [*args.overrides, "compile.compile=true"],
         }
     procs, logs = {}, {}

@@ -7,16 +7,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-# tests run the recipe eager whatever the default (see tests/recipes/test_continual_soc.py)
-EAGER = ["compile.compile=false"]
-
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-SCRIPT = RECIPES / "continual_soc.py"
+from tests.recipes.test_continual_soc import EAGER, SCRIPT, _compose
 
 TINY = [
     "env.tasks=[cartpole-balance,cartpole-swingup]",
@@ -29,13 +24,6 @@ TINY = [
     "model.expert_hidden=16",
     "continual.memory_size=1000",
 ]
-
-
-def _compose(overrides: list[str]):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose("continual_soc", overrides=[*EAGER, *overrides])
 
 
 def _off_device(named_tensors, device: torch.device) -> list[str]:

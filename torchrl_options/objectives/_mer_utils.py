@@ -19,7 +19,6 @@ __all__ = [
     "build_meta_optimizer",
     "MetaOptimizerFactory",
     "flatten",
-    "flat_dot",
     "global_norm",
     "cosine",
     "UpdateLog",
@@ -35,25 +34,16 @@ def global_norm(tensors: list[torch.Tensor]) -> torch.Tensor:
 
 
 def flatten(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """The tensors of a list as one flat vector (one copy; differentiable)."""
+    """The tensors of a list as one flat vector (one copy; differentiable).
+
+    Dot products of parameter-shaped lists go through it: one concatenation per list and one
+    ``dot``, instead of two ops per tensor (three times slower for the recipe's ~25 tensors).
+    """
     return torch.cat([t.reshape(-1) for t in tensors])
 
 
-def flat_dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    """Dot product of two parameter-shaped lists of tensors, as if each were flattened.
-
-    One concatenation per list and one ``dot``: a sum of per-tensor products is two ops per
-    tensor, about three times slower for the ~25 tensors of the recipe's losses.
-    """
-    return torch.dot(flatten(a), flatten(b))
-
-
-def cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    """Cosine similarity of two parameter-shaped lists of tensors."""
-    return _flat_cosine(flatten(a), flatten(b))
-
-
-def _flat_cosine(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def cosine(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Cosine similarity of two flat vectors (e.g. :func:`flatten` of two gradient lists)."""
     norm = torch.linalg.vector_norm(x) * torch.linalg.vector_norm(y)
     return torch.dot(x, y) / norm.clamp_min(1e-12)
 
@@ -195,10 +185,11 @@ class UpdateLog:
                 value = value.detach().reshape(())
                 self.sums[key] = self.sums[key] + value if key in self.sums else value
 
-    def add_alignment(self, current: list[torch.Tensor], memory: list[torch.Tensor]) -> None:
-        x, y = flatten(current).detach(), flatten(memory).detach()  # each list flattened once
-        self.cosines.append(_flat_cosine(x, y))
-        self.dots.append(torch.dot(x, y))
+    def add_alignment(self, current: torch.Tensor, memory: torch.Tensor) -> None:
+        """Records the cosine and dot of two :func:`flatten`-ed gradients."""
+        current, memory = current.detach(), memory.detach()
+        self.cosines.append(cosine(current, memory))
+        self.dots.append(torch.dot(current, memory))
 
     def result(self, step_norm: torch.Tensor) -> TensorDictBase:
         def mean(values: list[torch.Tensor]) -> torch.Tensor:

@@ -22,7 +22,7 @@ from torchrl_options.objectives._mer_utils import (
     UpdateLog,
     build_meta_optimizer,
     check_arguments,
-    flat_dot,
+    flatten,
     global_norm,
 )
 from torchrl_options.objectives.update_step import compile_loss_function
@@ -509,7 +509,7 @@ class MetaExperienceReplay:
             self._sgd_step(grads, log)
         if memory:
             with torch.no_grad():
-                log.add_alignment(current_grads, memory_grads)
+                log.add_alignment(flatten(current_grads), flatten(memory_grads))
 
     def _alignment_inner_batch(
         self, batch: TensorDictBase, memory: list[TensorDictBase], log: UpdateLog
@@ -522,17 +522,18 @@ class MetaExperienceReplay:
         # Double backward only when the dot product is differentiated (alignment_coef > 0).
         differentiate = self.alignment_coef > 0
         current_grads = self._grads(current_total, differentiate, retain_graph=True)
+        current_flat = flatten(current_grads)  # once for every memory batch
         objective = current_total
         dots = []
         for minibatch in memory:
             total, out = self._loss(minibatch)
             log.add(out, total, False)
-            grads = self._grads(total, differentiate, retain_graph=True)
-            dot = flat_dot(current_grads, grads)
+            grads = flatten(self._grads(total, differentiate, retain_graph=True))
+            dot = torch.dot(current_flat, grads)
             dots.append(dot.detach())
             objective = objective + (total - self.alignment_coef * dot) / len(memory)
             with torch.no_grad():
-                log.add_alignment(current_grads, grads)
+                log.add_alignment(current_flat, grads)
         log.alignment_dots.append(torch.stack(dots).mean())
         self._sgd_step(self._grads(objective), log)
 
