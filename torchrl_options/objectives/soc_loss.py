@@ -5,41 +5,45 @@ targets are in DESIGN.md §4. Modelled on :class:`torchrl.objectives.SACLoss`: t
 evaluations of ``forward`` are private methods, the per-sample equations are the pure
 functions of ``_soc_terms``.
 
-``LossModule.convert_to_functional(module, expand_dim=N)`` stacks ``N`` freshly resampled
-copies of the module's parameters, so the module the user passed (which the option selector
-acts with) would never be trained. Here member 0 starts from the module's own initialisation
-and the module's tensors are then pointed at member 0's storage.
-
-Tensors a critic shares with the actor or the termination network (the expert banks and gate
-tensors of the modular option-critic network, paper §4.3) are never copied: every ensemble member
-reads the live tensor (:class:`_SharedTensor`), so the critic the collector acts with is
-exactly the loss's first member whatever the number of updates.
+The critic ensembles keep the module the user passed as their live member 0, and the tensors a
+critic shares with the actor or the termination network live (``_live_critic_ensembles``);
+the argument checks are in ``_soc_checks``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from numbers import Number
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
-from torchrl.data.tensor_specs import Composite, TensorSpec
+from torchrl.data.tensor_specs import TensorSpec
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from torchrl_options._indexing import gather_option
-from torchrl_options._specs import check_positive_int
-from torchrl_options.modules import MixtureOfExperts, moe_balancing_loss
+from torchrl_options.modules import moe_balancing_loss
 from torchrl_options.objectives._functional import cache_values as _cache_values
 from torchrl_options.objectives._functional import (
     module_is_random,
     rsample_with_log_prob,
     vmap_module,
+)
+from torchrl_options.objectives._live_critic_ensembles import (
+    LiveCriticEnsembles,
+    find_shared_tensors,
+)
+from torchrl_options.objectives._soc_checks import (
+    check_arguments,
+    check_gamma,
+    missing_in_keys,
+    parse_epsilon,
+    resolve_target_entropy,
+    value_estimator_keys,
 )
 from torchrl_options.objectives._soc_terms import (
     critic_regression,
@@ -60,192 +64,7 @@ _OUT_KEYS = (
 )
 
 
-# --- argument checks ----------------------------------------------------------------------------
-def _check_arguments(
-    *,
-    num_options: int,
-    num_qvalue_nets: int,
-    loss_function: str,
-    reduction: str,
-    alpha_init: float,
-    balancing_coef: float,
-    termination_reg: float,
-) -> None:
-    """Raises ``ValueError`` naming the bad constructor argument and the accepted values."""
-    check_positive_int("num_options", num_options)
-    check_positive_int("num_qvalue_nets", num_qvalue_nets)
-    if loss_function not in ("l2", "smooth_l1", "l1"):
-        raise ValueError(f"loss_function must be 'l2', 'smooth_l1' or 'l1', got {loss_function!r}.")
-    if reduction not in ("mean", "sum"):
-        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}.")
-    if not isinstance(alpha_init, Number) or alpha_init <= 0:
-        raise ValueError(f"alpha_init must be a float > 0, got {alpha_init!r}.")
-    if not isinstance(balancing_coef, Number) or balancing_coef < 0:
-        raise ValueError(f"balancing_coef must be a float >= 0, got {balancing_coef!r}.")
-    # xi of eq. 17 is a margin added to the advantage so that options last (DESIGN.md §4):
-    # a negative margin would reward terminating, a NaN would poison every termination gradient.
-    if (
-        not isinstance(termination_reg, Number)
-        or isinstance(termination_reg, bool)
-        or not termination_reg >= 0
-        or termination_reg == float("inf")
-    ):
-        raise ValueError(f"termination_reg must be a finite float >= 0, got {termination_reg!r}.")
-
-
-def _check_gamma(gamma) -> float:
-    """Returns ``gamma`` as a float if it is a number (or one-element tensor) in [0, 1], else
-    raises naming it."""
-    if isinstance(gamma, Tensor) and gamma.numel() == 1:
-        value = float(gamma)
-    elif isinstance(gamma, Number) and not isinstance(gamma, bool):
-        value = float(gamma)
-    else:
-        raise ValueError(f"gamma must be a float in [0, 1], got {gamma!r}.")
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"gamma must be a float in [0, 1], got {gamma!r}.")
-    return value
-
-
-def _parse_epsilon(value) -> tuple[float | None, object | None]:
-    """``(fixed_value, None)`` for a float in [0, 1], ``(None, source)`` for an object whose
-    ``eps`` tensor is read live (e.g. TorchRL's ``EGreedyModule`` / ``OptionSelector``)."""
-    is_number = isinstance(value, Number) and not isinstance(value, bool)
-    if is_number or (isinstance(value, Tensor) and value.numel() == 1):
-        value = float(value)
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1], got {value}.")
-        return value, None
-    if isinstance(getattr(value, "eps", None), Tensor):
-        return None, value
-    raise ValueError(
-        "epsilon must be a float in [0, 1] or an object with an `eps` tensor "
-        f"(e.g. EGreedyModule), got {value!r}."
-    )
-
-
-def _resolve_target_entropy(
-    target_entropy: float | str,
-    action_spec: TensorSpec | None,
-    actor: nn.Module,
-    action_key: NestedKey,
-) -> float:
-    """A float, or ``"auto"``: ``-action_dim`` from ``action_spec`` or the actor's spec (as SACLoss)."""
-    if isinstance(target_entropy, Number) and not isinstance(target_entropy, bool):
-        return float(target_entropy)
-    if target_entropy != "auto":
-        raise ValueError(f"target_entropy must be a float or 'auto', got {target_entropy!r}.")
-    spec = action_spec if action_spec is not None else getattr(actor, "spec", None)
-    container_shape = torch.Size([])
-    if isinstance(spec, Composite):
-        container_shape = spec.shape
-        spec = spec.get(action_key, None)
-    if spec is None:
-        raise ValueError(
-            "target_entropy='auto' needs the action spec: pass action_spec or a float target_entropy."
-        )
-    return -float(spec.shape[len(container_shape) :].numel())
-
-
-def _missing_in_keys(tensordict: TensorDictBase, in_keys, tensor_keys) -> list[NestedKey]:
-    """The ``in_keys`` that ``tensordict`` lacks (one pass over them). ``("next", terminated)``
-    is optional where ``("next", done)`` is there: the loss falls back to ``done``."""
-    missing = [key for key in in_keys if tensordict.get(key, None) is None]
-    optional = ("next", tensor_keys.terminated)
-    if optional in missing and ("next", tensor_keys.done) not in missing:
-        missing.remove(optional)
-    return missing
-
-
-def _value_estimator_keys(tensor_keys) -> dict[str, NestedKey]:
-    """The value estimator's ``reward`` / ``done`` / ``terminated`` keys, from the loss's."""
-    return {
-        "reward": tensor_keys.reward,
-        "done": tensor_keys.done,
-        "terminated": tensor_keys.terminated,
-    }
-
-
-# --- critic ensembles whose member 0 is the passed module -----------------------------------------
-@dataclass(frozen=True)
-class _SharedTensor:
-    """A critic tensor that is a tensor of the actor or the termination network.
-
-    Attributes:
-        key: its key in the critic's parameters.
-        source: ``"actor_network_params"`` or ``"termination_network_params"``.
-        source_key: its key there.
-        trained_by_critic: whether the critic's loss reaches it (``separate_losses=False``, or
-            a MoE gate tensor, whose rows each route one component: the critic's forward only
-            reaches its own rows).
-    """
-
-    key: NestedKey
-    source: str
-    source_key: NestedKey
-    trained_by_critic: bool
-
-
-def _find_shared_tensors(
-    critic: nn.Module, sources: dict[str, nn.Module], separate_losses: bool
-) -> list[_SharedTensor]:
-    """The tensors of ``critic`` that belong to one of ``sources`` (name -> module)."""
-    owners = {}
-    for source, module in sources.items():
-        for key, value in TensorDict.from_module(module).items(True, True):
-            owners.setdefault(id(value), (source, key))
-    gate_tensors = {
-        id(p)
-        for m in critic.modules()
-        if isinstance(m, MixtureOfExperts)
-        for p in m.gate.parameters()
-    }
-    shared = []
-    for key, value in TensorDict.from_module(critic).items(True, True):
-        if id(value) in owners:
-            source, source_key = owners[id(value)]
-            trained = not separate_losses or id(value) in gate_tensors
-            shared.append(_SharedTensor(key, source, source_key, trained))
-    return shared
-
-
-def _init_first_member(
-    module: nn.Module, params: TensorDictBase, targets: TensorDictBase, shared: set
-) -> list[NestedKey]:
-    """Copies ``module``'s own values into member 0 of ``params`` and ``targets``.
-
-    Tensors in ``shared`` (parameters of the actor or termination network) are left to
-    ``convert_to_functional``. Returns the keys that belong to the critic alone.
-    """
-    own = []
-    with torch.no_grad():
-        for key, value in TensorDict.from_module(module).items(True, True):
-            if value in shared:
-                continue
-            own.append(key)
-            if isinstance(params.get(key), nn.Parameter):
-                params.get(key).data[0].copy_(value)
-                targets.get(key).data[0].copy_(value)
-    return own
-
-
-def _bind_first_member(module: nn.Module, params: TensorDictBase, keys: list[NestedKey]) -> None:
-    """Points ``module``'s own tensors at ensemble member 0 of ``params`` (shared storage)."""
-    for key in keys:
-        *path, leaf = key if isinstance(key, tuple) else (key,)
-        owner = module
-        for part in path:
-            owner = getattr(owner, part)
-        member0 = params.get(key).data[0]
-        if leaf in owner._parameters:
-            owner._parameters[leaf] = nn.Parameter(
-                member0, requires_grad=owner._parameters[leaf].requires_grad
-            )
-        else:
-            owner._buffers[leaf] = member0
-
-
-class SoftOptionCriticLoss(LossModule):
+class SoftOptionCriticLoss(LiveCriticEnsembles, LossModule):
     r"""Soft Option-Critic loss (paper §3, eqs. 14-17; appendix 7.1).
 
     Two intra-option critics :math:`Q_{\phi_j}(s,\cdot,a)` and two inter-option critics
@@ -420,7 +239,7 @@ class SoftOptionCriticLoss(LossModule):
         reduction: str = "mean",
         deactivate_vmap: bool = False,
     ) -> None:
-        _check_arguments(
+        check_arguments(
             num_options=num_options,
             num_qvalue_nets=num_qvalue_nets,
             loss_function=loss_function,
@@ -454,7 +273,7 @@ class SoftOptionCriticLoss(LossModule):
             (intra_qvalue_network, "intra_qvalue_network"),
             (inter_qvalue_network, "inter_qvalue_network"),
         ):
-            self.__dict__["_shared_tensors"][name] = _find_shared_tensors(
+            self.__dict__["_shared_tensors"][name] = find_shared_tensors(
                 module, sources, separate_losses
             )
             self.convert_to_functional(
@@ -478,7 +297,7 @@ class SoftOptionCriticLoss(LossModule):
         self.register_buffer(
             "target_entropy",
             torch.tensor(
-                _resolve_target_entropy(
+                resolve_target_entropy(
                     target_entropy, action_spec, actor_network, self.tensor_keys.action
                 ),
                 device=device,
@@ -498,94 +317,6 @@ class SoftOptionCriticLoss(LossModule):
         if "_first_member_keys" in self.__dict__:
             self._bind_first_members()  # device/dtype moves re-allocate the ensembles
         return out
-
-    # --- critic ensembles: member 0 is the passed module, shared tensors stay live ------------
-    def _setup_first_member(self, name: str, module: nn.Module, shared: set) -> None:
-        """:func:`_init_first_member` for the critic ``module`` that ``convert_to_functional``
-        stored as ``name``; its own keys are kept for :meth:`_bind_first_members`."""
-        keys = _init_first_member(
-            module,
-            getattr(self, name + "_params"),
-            self._modules["target_" + name + "_params"],
-            shared,
-        )  # (not getattr for the targets: that would warn "no updater")
-        self.__dict__.setdefault("_first_member_keys", {})[name] = keys
-
-    def _bind_first_members(self) -> None:
-        """:func:`_bind_first_member` for every critic set up by :meth:`_setup_first_member`,
-        and :meth:`_bind_shared_tensors` for its shared tensors."""
-        for name, keys in self.__dict__["_first_member_keys"].items():
-            _bind_first_member(getattr(self, name), getattr(self, name + "_params"), keys)
-            if name in self.__dict__.get("_shared_tensors", {}):
-                self._bind_shared_tensors(name)
-
-    def _bind_shared_tensors(self, name: str) -> None:
-        """Points the shared entries of ``<name>_params`` at the live source tensors again
-        (expanded views, no copy): after a device or dtype move they would be stale copies, and
-        ``SoftUpdate`` moves the target of a shared tensor towards these entries."""
-        params = getattr(self, name + "_params")
-        for shared in self.__dict__["_shared_tensors"][name]:
-            live = getattr(self, shared.source).get(shared.source_key)
-            view = live.data.expand(params.shape[0], *live.shape)
-            # A leaf that requires grad (a buffer, not a parameter: no optimizer sees it, and no
-            # forward differentiates through it): SoftUpdate only moves the targets of sources
-            # that require grad, and the shared tensors' targets must move too.
-            params.set(shared.key, view.requires_grad_(live.requires_grad))
-
-    def _online_critic_params(self, name: str) -> TensorDictBase:
-        """The parameters of the online critic ensemble ``name`` for a forward that is trained.
-
-        Without shared tensors these are ``<name>_params`` themselves. Shared tensors enter as
-        expansions of the live tensor over the ensemble dim, with gradient where the critic
-        trains them (:class:`_SharedTensor`) and detached elsewhere.
-        """
-        params = getattr(self, name + "_params")
-        shared_tensors = self.__dict__["_shared_tensors"][name]
-        if not shared_tensors:
-            return params
-        out = params.exclude(*[shared.key for shared in shared_tensors])
-        for shared in shared_tensors:
-            live = getattr(self, shared.source).get(shared.source_key)
-            if not shared.trained_by_critic:
-                live = live.detach()
-            out.set(shared.key, live.expand(params.shape[0], *live.shape))
-        return out
-
-    def _shared_state_dict_keys(self, prefix: str = "") -> set[str]:
-        """The state-dict keys of the shared entries of the critics' parameters: views of the
-        actor's / termination network's tensors, saved under those (see
-        :meth:`_register_shared_state_dict_hooks`)."""
-        keys = set()
-        for name, shared_tensors in self.__dict__.get("_shared_tensors", {}).items():
-            for shared in shared_tensors:
-                key = shared.key if isinstance(shared.key, tuple) else (shared.key,)
-                keys.add(prefix + ".".join((name + "_params", *key)))
-        return keys
-
-    def _register_shared_state_dict_hooks(self) -> None:
-        """Keeps the shared entries out of ``state_dict()`` and ``load_state_dict``.
-
-        They are expanded views of tensors that the state dict already holds under the actor's
-        or the termination network's parameters; loading into an expanded view is impossible
-        (one memory location per ensemble member) and, after loading the source, unnecessary.
-        """
-
-        def drop_on_save(module, state_dict, prefix, local_metadata):
-            for key in module._shared_state_dict_keys(prefix):
-                state_dict.pop(key, None)
-
-        def drop_on_load(module, state_dict, prefix, *args):
-            for key in module._shared_state_dict_keys(prefix):
-                state_dict.pop(key, None)  # checkpoints written before they were left out
-
-        def not_missing(module, incompatible_keys):
-            shared = module._shared_state_dict_keys()
-            missing = incompatible_keys.missing_keys
-            missing[:] = [key for key in missing if not any(key.endswith(s) for s in shared)]
-
-        self.register_state_dict_post_hook(drop_on_save)
-        self.register_load_state_dict_pre_hook(drop_on_load)
-        self.register_load_state_dict_post_hook(not_missing)
 
     def _make_vmap(self) -> None:
         kwargs = {"randomness": self.vmap_randomness, "pseudo_vmap": self.deactivate_vmap}
@@ -618,7 +349,7 @@ class SoftOptionCriticLoss(LossModule):
         super().__setattr__(name, value)
 
     def _set_epsilon(self, value: float | nn.Module) -> None:
-        fixed, source = _parse_epsilon(value)
+        fixed, source = parse_epsilon(value)
         if fixed is not None:
             self._epsilon.fill_(fixed)
         # kept out of the module tree: the selector's networks are not this loss's parameters
@@ -641,9 +372,9 @@ class SoftOptionCriticLoss(LossModule):
             return self.log_alpha.exp()
 
     # --- keys and value estimator -----------------------------------------------------------
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
+    def _forwardvalue_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
-            self._value_estimator.set_keys(**_value_estimator_keys(self.tensor_keys))
+            self._value_estimator.set_keys(**value_estimator_keys(self.tensor_keys))
         self._set_in_keys()
 
     def make_value_estimator(
@@ -651,7 +382,7 @@ class SoftOptionCriticLoss(LossModule):
     ) -> SoftOptionCriticLoss:
         """TD(0) estimator (``gamma`` in [0, 1], default 0.99); eq. 15's bootstrap value is passed to it directly."""
         if "gamma" in hyperparams:
-            _check_gamma(hyperparams["gamma"])
+            check_gamma(hyperparams["gamma"])
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
         if value_type is None:
             return self
@@ -659,7 +390,7 @@ class SoftOptionCriticLoss(LossModule):
             self,
             value_type,
             supported=(ValueEstimators.TD0,),
-            tensor_keys=_value_estimator_keys(self.tensor_keys),
+            tensor_keys=value_estimator_keys(self.tensor_keys),
             value_network=None,
             **hp,
         )
@@ -723,7 +454,7 @@ class SoftOptionCriticLoss(LossModule):
         except (KeyError, AttributeError, TypeError, RuntimeError) as err:
             # Checked only on failure: the happy path pays nothing. A missing key surfaces
             # as whatever the first reader of None raises ('NoneType' has no attribute ...).
-            missing = _missing_in_keys(tensordict, self.in_keys, self.tensor_keys)
+            missing = missing_in_keys(tensordict, self.in_keys, self.tensor_keys)
             if missing:
                 raise KeyError(
                     f"{type(self).__name__}: the batch is missing {missing}; the loss reads "
