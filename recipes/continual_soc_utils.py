@@ -528,9 +528,13 @@ class PlainUpdater:
         self.batch_size = int(cfg.optim.batch_size)
         self.params = [p for p in loss.parameters() if p.requires_grad]
         compile_cfg = cfg.compile
-        # capturable: the step count lives on the device, as CUDA graphs need
+        # capturable: the step count lives on the device, as CUDA graphs need; foreach: see
+        # MERUpdater
         self.optimizer = torch.optim.Adam(
-            self.params, lr=float(cfg.optim.lr), capturable=bool(compile_cfg.cudagraphs)
+            self.params,
+            lr=float(cfg.optim.lr),
+            capturable=bool(compile_cfg.cudagraphs),
+            foreach=True,
         )
         self.step = UpdateStep(
             loss,
@@ -588,9 +592,12 @@ class MERUpdater:
             generator=torch.Generator().manual_seed(int(cfg.seed)),
             compile=bool(cfg.compile.compile),
             compile_mode=cfg.compile.compile_mode,
-            # Adam on the Reptile displacement, built by MER over its own parameters
+            # Adam on the Reptile displacement, built by MER over its own parameters.
+            # foreach=True: on a CPU torch's default is the per-tensor Python loop (1.1 ms a
+            # step for the default agent's 25 tensors, 0.84 ms foreach); the same values bit
+            # for bit. (fused=True is faster still but rounds differently.)
             meta_optimizer=(
-                functools.partial(torch.optim.Adam, lr=float(cfg.optim.lr))
+                functools.partial(torch.optim.Adam, lr=float(cfg.optim.lr), foreach=True)
                 if mer_cfg.meta_optimizer == "adam"
                 else None
             ),

@@ -150,6 +150,41 @@ def test_optimizer_reset_clears_adam_state(utils):
     env.close()
 
 
+@pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
+def test_foreach_adam_trains_bit_for_bit_as_the_default_adam(utils, algo):
+    # The recipe asks for foreach Adam (on a CPU torch's default loops over the tensors in
+    # Python); the README's seeded tables rely on it changing no value.
+    cfg = _compose([*TINY, f"algo={algo}"])
+    env = utils.make_env(cfg, seed=0)
+    with torch.no_grad():
+        policy = make_agent_for(utils, cfg, env).policy
+        batch = env.rollout(60, policy, break_when_any_done=False).reshape(-1)
+    params = {}
+    for foreach in (True, False):
+        agent = make_agent_for(utils, cfg, env)
+        target = utils.make_target_updater(cfg, agent.loss)
+        updater = utils.make_updater(cfg, agent.loss, utils.make_replay_buffer(cfg), target)
+        assert updater.optimizer.defaults["foreach"] is True  # what the recipe builds
+        if not foreach:  # torch's default on a CPU, over the same tensors
+            default = torch.optim.Adam(updater.optimizer.param_groups[0]["params"], lr=cfg.optim.lr)
+            assert default.defaults["foreach"] is None
+            if hasattr(updater, "mer"):
+                updater.mer.meta_optimizer = default
+            else:
+                updater.optimizer = updater.step.optimizer = default
+        torch.manual_seed(1)
+        for _ in range(2):  # Adam's moments are not zero at the second step
+            assert len(list(updater.updates(batch[:48], 3))) == 3
+        params[foreach] = [p.detach().clone() for p in agent.loss.parameters()]
+    env.close()
+    assert all(torch.equal(a, b) for a, b in zip(params[True], params[False]))
+
+
+def make_agent_for(utils, cfg, env):
+    torch.manual_seed(0)
+    return utils.make_agent(cfg, env)
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
