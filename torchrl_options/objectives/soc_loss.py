@@ -372,7 +372,7 @@ class SoftOptionCriticLoss(LiveCriticEnsembles, LossModule):
             return self.log_alpha.exp()
 
     # --- keys and value estimator -----------------------------------------------------------
-    def _forwardvalue_estimator_keys(self, **kwargs) -> None:
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
             self._value_estimator.set_keys(**value_estimator_keys(self.tensor_keys))
         self._set_in_keys()
