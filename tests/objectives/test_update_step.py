@@ -20,7 +20,12 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import LossModule, SACLoss, SoftUpdate
 
 from tests.objectives.soc_nets import make_batch, make_loss
-from torchrl_options.objectives import MetaExperienceReplay, UpdateStep, compile_kwargs
+from torchrl_options.objectives import (
+    ForeachSoftUpdate,
+    MetaExperienceReplay,
+    UpdateStep,
+    compile_kwargs,
+)
 
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
@@ -58,7 +63,7 @@ def _sac_batch(b: int = 32, seed: int = 0) -> TensorDict:
     )
 
 
-def _steppers(loss, compile):
+def _steppers(loss, compile, target_updater=SoftUpdate):
     steps = []
     for compiled in (False, compile):
         copy_ = copy.deepcopy(loss)
@@ -67,15 +72,19 @@ def _steppers(loss, compile):
             (
                 copy_,
                 UpdateStep(
-                    copy_, optim, SoftUpdate(copy_, tau=0.1), max_grad_norm=1.0, compile=compiled
+                    copy_,
+                    optim,
+                    target_updater(copy_, tau=0.1),
+                    max_grad_norm=1.0,
+                    compile=compiled,
                 ),
             )
         )
     return steps
 
 
-def _run_and_compare(loss, batches, compile, seed=0):
-    (eager_loss, eager), (compiled_loss, compiled) = _steppers(loss, compile)
+def _run_and_compare(loss, batches, compile, seed=0, target_updater=SoftUpdate):
+    (eager_loss, eager), (compiled_loss, compiled) = _steppers(loss, compile, target_updater)
     for batch in batches:
         torch.manual_seed(seed)
         expected = eager(batch.clone())
@@ -120,15 +129,22 @@ def test_update_step_moves_targets_and_reports_the_unclipped_grad_norm():
     assert all(p.grad is None for p in loss.parameters())  # zero_grad(set_to_none=True)
 
 
-def test_compiled_soc_step_matches_eager_aot_eager():
+@pytest.mark.parametrize("target_updater", [SoftUpdate, ForeachSoftUpdate])
+def test_compiled_soc_step_matches_eager_aot_eager(target_updater):
+    # ForeachSoftUpdate (the recipe's) traced inside the compiled step, as SoftUpdate is
     torch.manual_seed(0)
     loss = make_loss(hidden=8, epsilon=0.1)
     loss.make_value_estimator(gamma=0.9)
     batches = [make_batch(batch=16, seed=s) for s in range(2)]
-    eager_loss, _ = _run_and_compare(loss, batches, {"backend": "aot_eager"})
+    eager_loss, _ = _run_and_compare(
+        loss, batches, {"backend": "aot_eager"}, target_updater=target_updater
+    )
     assert not torch.equal(  # it trained
         next(iter(eager_loss.parameters())), next(iter(loss.parameters()))
     )
+    for key, value in eager_loss.state_dict().items():  # and moved its targets
+        if key.startswith("target_") and "_params." in key:
+            assert not torch.equal(value, loss.state_dict()[key]), key
 
 
 @pytest.mark.slow

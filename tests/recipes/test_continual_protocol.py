@@ -9,9 +9,11 @@ import math
 
 import pytest
 import torch
+from torchrl.objectives import SoftUpdate
 
 from tests.recipes.test_continual_soc import TINY, _compose
 from torchrl_options.checkpoint import load_checkpoint
+from torchrl_options.objectives import ForeachSoftUpdate
 
 FRAMES_PER_TASK = 100  # TINY_BUDGET's
 
@@ -151,21 +153,26 @@ def test_optimizer_reset_clears_adam_state(utils):
 
 
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
-def test_foreach_adam_trains_bit_for_bit_as_the_default_adam(utils, algo):
+def test_foreach_adam_and_soft_update_train_bit_for_bit_as_the_stock_ones(utils, algo):
     # The recipe asks for foreach Adam (on a CPU torch's default loops over the tensors in
-    # Python); the README's seeded tables rely on it changing no value.
+    # Python) and moves its targets with ForeachSoftUpdate; the README's seeded tables rely on
+    # neither changing a value: parameters and targets equal those of torch's default Adam and
+    # TorchRL's SoftUpdate.
     cfg = _compose([*TINY, f"algo={algo}"])
     env = utils.make_env(cfg, seed=0)
     with torch.no_grad():
         policy = make_agent_for(utils, cfg, env).policy
         batch = env.rollout(60, policy, break_when_any_done=False).reshape(-1)
-    params = {}
-    for foreach in (True, False):
+    states = {}
+    for recipe in (True, False):
         agent = make_agent_for(utils, cfg, env)
         target = utils.make_target_updater(cfg, agent.loss)
+        assert isinstance(target, ForeachSoftUpdate)  # what the recipe builds
+        if not recipe:
+            target = SoftUpdate(agent.loss, tau=float(cfg.loss.tau))
         updater = utils.make_updater(cfg, agent.loss, utils.make_replay_buffer(cfg), target)
         assert updater.optimizer.defaults["foreach"] is True  # what the recipe builds
-        if not foreach:  # torch's default on a CPU, over the same tensors
+        if not recipe:  # torch's default on a CPU, over the same tensors
             default = torch.optim.Adam(updater.optimizer.param_groups[0]["params"], lr=cfg.optim.lr)
             assert default.defaults["foreach"] is None
             if hasattr(updater, "mer"):
@@ -175,9 +182,10 @@ def test_foreach_adam_trains_bit_for_bit_as_the_default_adam(utils, algo):
         torch.manual_seed(1)
         for _ in range(2):  # Adam's moments are not zero at the second step
             assert len(list(updater.updates(batch[:48], 3))) == 3
-        params[foreach] = [p.detach().clone() for p in agent.loss.parameters()]
+        states[recipe] = {k: v.clone() for k, v in agent.loss.state_dict().items()}
     env.close()
-    assert all(torch.equal(a, b) for a, b in zip(params[True], params[False]))
+    assert any(key.startswith("target_") for key in states[True])
+    assert all(torch.equal(value, states[False][key]) for key, value in states[True].items())
 
 
 def make_agent_for(utils, cfg, env):

@@ -2,6 +2,13 @@
 
 from torchrl_options.objectives.mer import MetaExperienceReplay
 from torchrl_options.objectives.soc_loss import SoftOptionCriticLoss
+from torchrl_options.objectives.soft_update import ForeachSoftUpdate
 from torchrl_options.objectives.update_step import UpdateStep, compile_kwargs
 
-__all__ = ["MetaExperienceReplay", "SoftOptionCriticLoss", "UpdateStep", "compile_kwargs"]
+__all__ = [
+    "ForeachSoftUpdate",
+    "MetaExperienceReplay",
+    "SoftOptionCriticLoss",
+    "UpdateStep",
+    "compile_kwargs",
+]
