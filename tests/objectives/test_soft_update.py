@@ -9,7 +9,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from tests.objectives.soc_nets import make_loss
-from tests.objectives.test_update_step import _sac
+from tests.objectives.test_update_step import _sac, target_network_state
 from torchrl_options.objectives import ForeachSoftUpdate
 
 
@@ -21,28 +21,19 @@ def _perturb(loss, seed: int) -> None:
             param.add_(0.1 * torch.randn(param.shape, generator=g))
 
 
-def _targets(loss) -> dict[str, torch.Tensor]:
-    # the target networks' tensors (not e.g. the SAC loss's target_entropy buffer)
-    return {
-        k: v.clone()
-        for k, v in loss.state_dict().items()
-        if k.startswith("target_") and "_params." in k
-    }
-
-
 @pytest.mark.parametrize("make", [lambda: make_loss(hidden=8), lambda: _sac(width=8)])
 def test_moves_every_target_as_torchrl_soft_update_does_bit_for_bit(make):
     torch.manual_seed(0)
     reference = make()
     loss = copy.deepcopy(reference)
     updaters = SoftUpdate(reference, tau=0.3), ForeachSoftUpdate(loss, tau=0.3)
-    before = _targets(loss)
+    before = target_network_state(loss)
     assert before  # the losses have target networks
     for seed in range(3):
         for each, updater in zip((reference, loss), updaters):
             _perturb(each, seed)
             updater.step()
-    moved, expected = _targets(loss), _targets(reference)
+    moved, expected = target_network_state(loss), target_network_state(reference)
     assert moved.keys() == expected.keys() == before.keys()
     for key, value in moved.items():
         assert torch.equal(value, expected[key]), key

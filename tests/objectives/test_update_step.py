@@ -46,6 +46,15 @@ def _sac(width: int = 16, activation: type[nn.Module] = nn.Tanh) -> SACLoss:
     return loss
 
 
+def target_network_state(loss) -> dict[str, torch.Tensor]:
+    """Copies of the loss's target-network tensors (not e.g. ``SACLoss``'s ``target_entropy``)."""
+    return {
+        k: v.clone()
+        for k, v in loss.state_dict().items()
+        if k.startswith("target_") and "_params." in k
+    }
+
+
 def _sac_batch(b: int = 32, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     return TensorDict(
@@ -142,9 +151,9 @@ def test_compiled_soc_step_matches_eager_aot_eager(target_updater):
     assert not torch.equal(  # it trained
         next(iter(eager_loss.parameters())), next(iter(loss.parameters()))
     )
-    for key, value in eager_loss.state_dict().items():  # and moved its targets
-        if key.startswith("target_") and "_params." in key:
-            assert not torch.equal(value, loss.state_dict()[key]), key
+    initial = target_network_state(loss)
+    for key, value in target_network_state(eager_loss).items():  # and moved its targets
+        assert not torch.equal(value, initial[key]), key
 
 
 @pytest.mark.slow

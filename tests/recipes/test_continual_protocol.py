@@ -184,7 +184,8 @@ def test_foreach_adam_and_soft_update_train_bit_for_bit_as_the_stock_ones(utils,
             assert len(list(updater.updates(batch[:48], 3))) == 3
         states[recipe] = {k: v.clone() for k, v in agent.loss.state_dict().items()}
     env.close()
-    assert any(key.startswith("target_") for key in states[True])
+    # the target networks are compared too (not only e.g. SACLoss's target_entropy buffer)
+    assert any(key.startswith("target_") and "_params." in key for key in states[True])
     assert all(torch.equal(value, states[False][key]) for key, value in states[True].items())
 
 

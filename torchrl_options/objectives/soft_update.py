@@ -14,10 +14,11 @@ class ForeachSoftUpdate(SoftUpdate):
     ``torch._foreach_lerp_``: :math:`\bar\theta \leftarrow \bar\theta + \tau(\theta - \bar\theta)`.
 
     TorchRL's ``step`` calls ``target.data.lerp_(source.data, tau)`` once per target network,
-    on TensorDicts, and building those ``.data`` TensorDicts is most of its cost: about 0.7 ms a
-    step for the default ``soc_moe_mer`` agent's four target networks on a CPU, some 10 s of a
-    default run (one step per update), against tens of microseconds for one foreach call over
-    the same tensors. Everything else is TorchRL's: construction (``tau`` or ``eps``), the
+    on TensorDicts, and building those ``.data`` TensorDicts is most of its cost: 0.8–1.0 ms a
+    step for the default ``soc_moe_mer`` agent's target networks on a CPU, about 10 s of a
+    default run (one step per update), against 0.11–0.14 ms here (most of it the walk over the
+    parameter TensorDicts that pairs the tensors; the foreach call itself is tens of
+    microseconds). Everything else is TorchRL's: construction (``tau`` or ``eps``), the
     pairing of ``target_<name>`` with ``<name>``, ``init_``, ``state_dict``. The values are
     TorchRL's bit for bit: a foreach lerp runs the same lerp kernel on every tensor.
 
