@@ -12,8 +12,9 @@ Frames/s, one process, measured side by side (absolute numbers drift on shared m
   top-``k``) over the option env;
 * with ``--compile``, the option policy and the SAC actor compiled by the ``Collector``
   (``compile_policy=True``: ``torch.compile`` of the policy), and the option policy as the
-  recipe compiles it (``CompiledPolicy``: compiled on its ``in_keys`` only); the first batch,
-  which compiles, is timed apart.
+  recipe compiles it (``CompiledPolicy``: compiled on its ``in_keys`` only, inductor's C++
+  wrapper on a CPU) and the same with inductor's Python wrapper (``cpp_wrapper=False``); the
+  first batch, which compiles, is timed apart.
 
 Usage::
 
@@ -219,6 +220,13 @@ def main() -> None:
                 False,
                 True,
             ),
+            (
+                "option policy, CompiledPolicy, Python wrapper",
+                option_env,
+                CompiledPolicy(agent.policy, compile={"options": {"cpp_wrapper": False}}),
+                False,
+                True,
+            ),
         ]
     runs = {"raw dm_control": lambda: raw_dm_control(args.frames, args.num_envs)}
     for label, make_env, policy, by_collector, compiled in collected:
@@ -245,7 +253,7 @@ def main() -> None:
         f"threads={args.threads}, frames per CPU-second (best of repeats)"
     )
     for name, fps in best.items():
-        print(f"  {name:<30s} {fps:9.0f} frames/s")
+        print(f"  {name:<46s} {fps:9.0f} frames/s")
     option = best["option policy"]
     pair_ratios = round_ratios(
         [r["option policy"] for r in per_repetition],

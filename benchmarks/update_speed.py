@@ -9,7 +9,9 @@ per-round ratios (DESIGN.md §6). With ``--compile`` every variant also runs com
 (``torch.compile`` of the whole step; for MER, of the loss), compile time reported apart;
 ``--without-relu-pass`` adds each variant compiled without ``ReluBackwardAsSign`` (the
 joint-graph pass ``UpdateStep`` and MER install), side by side. SAC's networks use ReLU, as
-the recipe's and the option networks do.
+the recipe's and the option networks do. ``--python-wrapper`` adds each variant compiled with
+inductor's Python wrapper (``cpp_wrapper=False``; on a CPU the package compiles with its C++
+wrapper, ``default_inductor_options``), side by side.
 
     python benchmarks/update_speed.py                    # eager: 5 rounds x 100 updates
     python benchmarks/update_speed.py --quick --compile  # 3 rounds x 20, eager and compiled
@@ -176,6 +178,11 @@ def main() -> None:
         action="store_true",
         help="with --compile, also run each variant compiled without ReluBackwardAsSign",
     )
+    parser.add_argument(
+        "--python-wrapper",
+        action="store_true",
+        help="with --compile, also run each variant compiled with inductor's Python wrapper",
+    )
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.updates = 3, 20
@@ -200,6 +207,8 @@ def main() -> None:
         modes[" compiled"] = True
         if args.without_relu_pass:  # the joint-graph pass turned off (see with_training_passes)
             modes[" compiled-no-pass"] = {"options": {"joint_custom_pre_pass": None}}
+        if args.python_wrapper:  # inductor's Python wrapper (see default_inductor_options)
+            modes[" compiled-python-wrapper"] = {"options": {"cpp_wrapper": False}}
     runners = {}
     for name in names:
         make, batch, mer = builders[name]
@@ -239,6 +248,8 @@ def main() -> None:
             print(f"ratio {name} / eager = {ratio(name, name[: -len(' compiled')])}")
         if f"{name}-no-pass" in rates:
             print(f"ratio {name} / {name}-no-pass = {ratio(name, name + '-no-pass')}")
+        if f"{name}-python-wrapper" in rates:
+            print(f"ratio {name} / {name}-python-wrapper = {ratio(name, name + '-python-wrapper')}")
     if base in rates:
         for name in rates:
             if name != base and name.endswith("compiled") == base.endswith("compiled"):

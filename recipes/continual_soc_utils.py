@@ -73,8 +73,10 @@ from torchrl_options.objectives import (
     MetaExperienceReplay,
     SoftOptionCriticLoss,
     UpdateStep,
+    compile_kwargs,
+    default_inductor_options,
+    with_inductor_options,
 )
-from torchrl_options.objectives.update_step import compile_kwargs
 
 logger = logging.getLogger(__name__)
 
@@ -403,9 +405,15 @@ def buffer_fingerprint(buffer) -> str:
 # --- collector --------------------------------------------------------------------------------
 
 
-def policy_compile_kwargs(cfg: DictConfig) -> dict | None:
-    """``torch.compile`` kwargs for the collection and evaluation policy (``None``: eager)."""
-    return compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+def policy_compile_kwargs(cfg: DictConfig, policy: nn.Module) -> dict | None:
+    """``torch.compile`` kwargs for the collection and evaluation policy (``None``: eager);
+    on a CPU with inductor's C++ wrapper, as :class:`CompiledPolicy` compiles it."""
+    kwargs = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
+    return (
+        None
+        if kwargs is None
+        else with_inductor_options(kwargs, **default_inductor_options(policy))
+    )
 
 
 def rollout_policy(cfg: DictConfig, policy: TensorDictModuleBase) -> TensorDictModuleBase:
@@ -414,7 +422,7 @@ def rollout_policy(cfg: DictConfig, policy: TensorDictModuleBase) -> TensorDictM
     ``Collector(compile_policy=...)``: that one compiles on the collector's carrier, whose key
     set changes over the first steps, and compiled four graphs of the option policy (about 20 s
     of a cold start); ``CompiledPolicy`` compiles one per exploration mode."""
-    compiled = policy_compile_kwargs(cfg)
+    compiled = policy_compile_kwargs(cfg, policy)
     return policy if compiled is None else CompiledPolicy(policy, compile=compiled)
 
 
@@ -497,7 +505,7 @@ def make_collector(cfg: DictConfig, policy: nn.Module, *, start_frames: int, tot
     if workers == 1:
         return Collector(factories[0](), policy, **common, **devices)
     return MultiSyncCollector(
-        factories, plain, compile_policy=policy_compile_kwargs(cfg), **common, **devices
+        factories, plain, compile_policy=policy_compile_kwargs(cfg, plain), **common, **devices
     )
 
 

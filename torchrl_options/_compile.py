@@ -1,7 +1,8 @@
 """``torch.compile`` helpers shared by the compiled update steps and the compiled policy.
 
-:func:`compile_kwargs` reads a ``compile`` switch (public as
-``torchrl_options.objectives.compile_kwargs``). :func:`uniform_tensordict` makes inputs look
+:func:`compile_kwargs` reads a ``compile`` switch; :func:`with_inductor_options` and
+:func:`default_inductor_options` add the inductor options this package compiles with (the three
+public in ``torchrl_options.objectives``). :func:`uniform_tensordict` makes inputs look
 alike to ``torch.compile``: one compiled graph for every batch.
 
 Dynamo guards on the Python structure of a tensordict argument: its number of keys, its
@@ -24,9 +25,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
+from torch import nn
 
-__all__ = ["compile_kwargs", "uniform_tensordict"]
+__all__ = [
+    "compile_kwargs",
+    "default_inductor_options",
+    "uniform_tensordict",
+    "with_inductor_options",
+]
 
 
 def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
@@ -55,6 +63,57 @@ def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> d
         )
     if mode not in (None, "default"):
         kwargs["mode"] = mode
+    return kwargs
+
+
+def default_inductor_options(module: nn.Module) -> dict[str, Any]:
+    """Inductor options this package compiles ``module`` with, from its parameters' device.
+
+    On a CPU, ``{"cpp_wrapper": True}``: inductor writes the graph's wrapper (the code that
+    allocates buffers and calls each kernel) in C++ and builds the graph as one shared library,
+    instead of a Python wrapper and one library per kernel. Each build pays about half a second
+    of loading torch's precompiled header, so a graph of the default recipe's loss (34 kernels)
+    builds in one compiler run instead of 34 (23 s of compiler time instead of 36 s for its
+    graphs), and a call skips the Python wrapper's per-kernel dispatch (3-8 % more updates/s,
+    ``benchmarks/update_speed.py``). The kernels are the same, so are the values. Elsewhere
+    (CUDA, no parameters): nothing. A caller's own ``options={"cpp_wrapper": False}`` wins.
+
+    Examples:
+        >>> default_inductor_options(torch.nn.Linear(2, 2))
+        {'cpp_wrapper': True}
+    """
+    device = next((p.device for p in module.parameters()), None)
+    if device is not None and device.type == "cpu":
+        return {"cpp_wrapper": True}
+    return {}
+
+
+def with_inductor_options(kwargs: dict[str, Any], **defaults: Any) -> dict[str, Any]:
+    """``torch.compile`` kwargs with ``defaults`` added to inductor's ``options``.
+
+    Only for the inductor backend (the default), and only the options the caller did not set
+    (theirs win). ``torch.compile`` takes ``mode`` or ``options``, not both: a ``mode`` is
+    replaced by the inductor options it stands for (``torch._inductor.list_mode_options``).
+
+    Examples:
+        >>> with_inductor_options({}, cpp_wrapper=True)
+        {'options': {'cpp_wrapper': True}}
+        >>> with_inductor_options({"options": {"cpp_wrapper": False}}, cpp_wrapper=True)
+        {'options': {'cpp_wrapper': False}}
+        >>> with_inductor_options({"backend": "aot_eager"}, cpp_wrapper=True)
+        {'backend': 'aot_eager'}
+    """
+    if kwargs.get("backend", "inductor") != "inductor":
+        return kwargs
+    options = dict(kwargs.get("options") or {})
+    missing = {key: value for key, value in defaults.items() if key not in options}
+    if not missing:
+        return kwargs
+    kwargs = dict(kwargs)
+    mode = kwargs.pop("mode", None)
+    if mode not in (None, "default"):
+        options = {**torch._inductor.list_mode_options(mode, kwargs.get("dynamic")), **options}
+    kwargs["options"] = {**options, **missing}
     return kwargs
 
 

@@ -17,7 +17,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_options._compile import compile_kwargs, uniform_tensordict
+from torchrl_options._compile import (
+    compile_kwargs,
+    default_inductor_options,
+    uniform_tensordict,
+    with_inductor_options,
+)
 
 __all__ = ["CompiledPolicy"]
 
@@ -40,6 +45,9 @@ class CompiledPolicy(TensorDictModuleBase):
             (e.g. ``{"backend": "aot_eager"}``); see
             :func:`~torchrl_options.objectives.compile_kwargs`.
         compile_mode: ``torch.compile``'s ``mode`` (``None``, ``"reduce-overhead"``, ...).
+            On a CPU inductor builds the graph with a C++ wrapper
+            (:func:`~torchrl_options.objectives.default_inductor_options`; pass
+            ``compile={"options": {"cpp_wrapper": False}}`` for its Python wrapper).
 
     Examples:
         >>> import torch
@@ -72,7 +80,7 @@ class CompiledPolicy(TensorDictModuleBase):
         self.policy = policy
         self.in_keys = list(policy.in_keys)
         self.out_keys = list(policy.out_keys)
-        self._compile_kwargs = kwargs
+        self._compile_kwargs = with_inductor_options(kwargs, **default_inductor_options(policy))
         self._compiled = None
 
     @property

@@ -17,7 +17,11 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import TargetNetUpdater
 
-from torchrl_options._compile import compile_kwargs
+from torchrl_options._compile import (
+    compile_kwargs,
+    default_inductor_options,
+    with_inductor_options,
+)
 from torchrl_options.objectives._compile_passes import ReluBackwardAsSign
 from torchrl_options.objectives._mer_utils import global_norm
 
@@ -37,7 +41,9 @@ def compile_loss_function(
     built inside a compiled function, it changes ``len(loss._modules)``, a guard of the first
     graph, and the whole step compiles a second time (about a third of the warm-up on a CPU).
     A loss without a default estimator (``default_value_estimator = None``, e.g. a custom
-    ``LossModule`` that never bootstraps) is left alone: building one would raise.
+    ``LossModule`` that never bootstraps) is left alone: building one would raise. Inductor
+    gets :func:`with_training_passes` and, on a CPU, a C++ wrapper
+    (:func:`~torchrl_options.objectives.default_inductor_options`).
     """
     kwargs = compile_kwargs(compile, mode)
     if kwargs is None:
@@ -45,6 +51,7 @@ def compile_loss_function(
     lazy = getattr(loss_module, "_value_estimator", True) is None
     if lazy and getattr(loss_module, "default_value_estimator", None) is not None:
         loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
+    kwargs = with_inductor_options(kwargs, **default_inductor_options(loss_module))
     return torch.compile(fn, **with_training_passes(kwargs))
 
 
@@ -62,18 +69,7 @@ def with_training_passes(kwargs: dict[str, Any]) -> dict[str, Any]:
         >>> with_training_passes({"backend": "aot_eager"})
         {'backend': 'aot_eager'}
     """
-    if kwargs.get("backend", "inductor") != "inductor":
-        return kwargs
-    options = dict(kwargs.get("options") or {})
-    if "joint_custom_pre_pass" in options:
-        return kwargs
-    kwargs = dict(kwargs)
-    mode = kwargs.pop("mode", None)
-    if mode not in (None, "default"):
-        options = {**torch._inductor.list_mode_options(mode, kwargs.get("dynamic")), **options}
-    options["joint_custom_pre_pass"] = ReluBackwardAsSign()
-    kwargs["options"] = options
-    return kwargs
+    return with_inductor_options(kwargs, joint_custom_pre_pass=ReluBackwardAsSign())
 
 
 class UpdateStep:

@@ -1,0 +1,88 @@
+"""The inductor options every compiled function of the package gets (C++ wrapper on a CPU).
+
+``torch.compile`` is replaced by a recorder in the wiring tests: they check which kwargs reach
+it, not inductor itself (the compiled-vs-eager tests of ``test_update_step.py``,
+``test_compiled_policy.py`` and the recipe's compile tests run inductor with these options).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+from torchrl.data import Bounded
+
+from torchrl_options.modules import CompiledPolicy, make_option_agent
+from torchrl_options.objectives import (
+    UpdateStep,
+    default_inductor_options,
+    with_inductor_options,
+)
+from torchrl_options.objectives._compile_passes import ReluBackwardAsSign
+
+from .test_update_step import _sac
+
+
+def test_default_options_give_cpu_modules_a_cpp_wrapper_only():
+    assert default_inductor_options(nn.Linear(2, 2)) == {"cpp_wrapper": True}
+    assert default_inductor_options(nn.Linear(2, 2, device="meta")) == {}
+    assert default_inductor_options(nn.ReLU()) == {}  # no parameters: no device to go by
+
+
+def test_with_inductor_options_adds_only_what_the_caller_left_unset():
+    assert with_inductor_options({}, cpp_wrapper=True) == {"options": {"cpp_wrapper": True}}
+    mine = {"options": {"cpp_wrapper": False}, "fullgraph": True}
+    assert with_inductor_options(mine, cpp_wrapper=True) == mine
+    merged = with_inductor_options({"options": {"max_autotune": True}}, cpp_wrapper=True)
+    assert merged == {"options": {"max_autotune": True, "cpp_wrapper": True}}
+    assert with_inductor_options({"backend": "aot_eager"}, cpp_wrapper=True) == {
+        "backend": "aot_eager"
+    }
+    # torch.compile takes mode or options: the mode becomes the options it stands for
+    kwargs = with_inductor_options({"mode": "max-autotune", "dynamic": False}, cpp_wrapper=True)
+    assert "mode" not in kwargs and kwargs["dynamic"] is False
+    assert kwargs["options"]["max_autotune"] is True and kwargs["options"]["cpp_wrapper"] is True
+    # nothing to add: the caller's dict itself, mode and all
+    assert with_inductor_options({"mode": "max-autotune"}) == {"mode": "max-autotune"}
+
+
+@pytest.fixture
+def compile_calls(monkeypatch):
+    """``torch.compile`` replaced by a recorder of its kwargs that returns the function."""
+    calls = []
+
+    def record(fn, **kwargs):
+        calls.append(kwargs)
+        return fn
+
+    monkeypatch.setattr(torch, "compile", record)
+    return calls
+
+
+def test_update_step_compiles_with_the_cpp_wrapper_and_the_training_pass(compile_calls):
+    loss = _sac()
+    UpdateStep(loss, torch.optim.Adam(loss.parameters()), compile=True)
+    (options,) = (call["options"] for call in compile_calls)
+    assert options["cpp_wrapper"] is True
+    assert isinstance(options["joint_custom_pre_pass"], ReluBackwardAsSign)
+    loss = _sac()
+    UpdateStep(
+        loss,
+        torch.optim.Adam(loss.parameters()),
+        compile={"options": {"cpp_wrapper": False}},
+        compile_mode="max-autotune",
+    )
+    options = compile_calls[-1]["options"]
+    assert options["cpp_wrapper"] is False and options["max_autotune"] is True
+    assert "mode" not in compile_calls[-1]
+
+
+def test_compiled_policy_compiles_with_the_cpp_wrapper(compile_calls):
+    agent = make_option_agent(5, Bounded(-1.0, 1.0, shape=(1,)), 2, num_cells=16)
+    policy = CompiledPolicy(agent.policy)
+    assert policy._compile_kwargs == {"options": {"cpp_wrapper": True}}
+    off = CompiledPolicy(agent.policy, compile={"options": {"cpp_wrapper": False}})
+    assert off._compile_kwargs == {"options": {"cpp_wrapper": False}}
+    assert CompiledPolicy(agent.policy, compile={"backend": "eager"})._compile_kwargs == {
+        "backend": "eager"
+    }
