@@ -68,6 +68,7 @@ def test_compile_key_compiles_the_collection_policy(utils, schema, compiled):
     assert (policy is agent.policy) == (not compiled)
     if compiled:
         assert policy.policy is agent.policy
+        assert policy._compile_kwargs == {"options": {"cpp_wrapper": True}}  # CPU: C++ wrapper
     collector = u.make_collector(cfg, policy, start_frames=0, total_frames=100)
     try:
         assert not collector.compiled_policy  # not torchrl's compile_policy: see rollout_policy
@@ -87,6 +88,8 @@ def test_worker_processes_get_the_policy_itself_compiled_by_torchrl(utils, schem
     try:
         assert collector.compiled_policy
         assert collector.policy is agent.policy
+        # the workers compile with the options of this process's CompiledPolicy
+        assert collector.compiled_policy_kwargs == policy._compile_kwargs
     finally:
         collector.shutdown()
 
