@@ -72,11 +72,12 @@ def default_inductor_options(module: nn.Module) -> dict[str, Any]:
     On a CPU, ``{"cpp_wrapper": True}``: inductor writes the graph's wrapper (the code that
     allocates buffers and calls each kernel) in C++ and builds the graph as one shared library,
     instead of a Python wrapper and one library per kernel. Each build pays about half a second
-    of loading torch's precompiled header, so a graph of the default recipe's loss (34 kernels)
-    builds in one compiler run instead of 34 (23 s of compiler time instead of 36 s for its
-    graphs), and a call skips the Python wrapper's per-kernel dispatch (3-8 % more updates/s,
-    ``benchmarks/update_speed.py``). The kernels are the same, so are the values. Elsewhere
-    (CUDA, no parameters): nothing. A caller's own ``options={"cpp_wrapper": False}`` wins.
+    of loading torch's precompiled header, so the default recipe's four graphs (34 kernels)
+    build in 5 compiler runs instead of 34 (20-23 s of compiler time instead of 36 s), and a
+    call skips the Python wrapper's per-kernel dispatch: the compiled default recipe ran 4.5 %
+    faster side by side on a 2-core CPU, 5 s of it compile (README, "Compiled updates"). The
+    kernels are the same, so are the values. Elsewhere (CUDA, no parameters): nothing. A
+    caller's own ``options={"cpp_wrapper": False}`` wins.
 
     Examples:
         >>> default_inductor_options(torch.nn.Linear(2, 2))
