@@ -74,8 +74,6 @@ from torchrl_options.objectives import (
     SoftOptionCriticLoss,
     UpdateStep,
     compile_kwargs,
-    default_inductor_options,
-    with_inductor_options,
 )
 
 logger = logging.getLogger(__name__)
@@ -408,12 +406,7 @@ def buffer_fingerprint(buffer) -> str:
 def policy_compile_kwargs(cfg: DictConfig, policy: nn.Module) -> dict | None:
     """``torch.compile`` kwargs for the collection and evaluation policy (``None``: eager);
     on a CPU with inductor's C++ wrapper, as :class:`CompiledPolicy` compiles it."""
-    kwargs = compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode)
-    return (
-        None
-        if kwargs is None
-        else with_inductor_options(kwargs, **default_inductor_options(policy))
-    )
+    return compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode, module=policy)
 
 
 def rollout_policy(cfg: DictConfig, policy: TensorDictModuleBase) -> TensorDictModuleBase:

@@ -37,19 +37,24 @@ __all__ = [
 ]
 
 
-def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> dict | None:
+def compile_kwargs(
+    compile: bool | dict[str, Any], mode: str | None = None, *, module: nn.Module | None = None
+) -> dict | None:
     """``torch.compile`` keyword arguments from a ``compile`` switch, or ``None`` when off.
 
     ``compile`` is ``False`` (eager), ``True`` (``torch.compile`` defaults, inductor) or a dict
     of ``torch.compile`` keyword arguments (e.g. ``{"backend": "aot_eager"}``); ``mode`` is
     ``torch.compile``'s ``mode`` (``None``/``"default"``, ``"reduce-overhead"``,
-    ``"max-autotune"``...).
+    ``"max-autotune"``...). With ``module`` (what will be compiled), inductor also gets
+    :func:`default_inductor_options` for it, where the caller set none of its own.
 
     Examples:
         >>> compile_kwargs(False) is None
         True
         >>> compile_kwargs(True, mode="max-autotune")
         {'mode': 'max-autotune'}
+        >>> compile_kwargs(True, module=torch.nn.Linear(2, 2))
+        {'options': {'cpp_wrapper': True}}
     """
     if compile is False or compile is None:
         return None
@@ -63,6 +68,8 @@ def compile_kwargs(compile: bool | dict[str, Any], mode: str | None = None) -> d
         )
     if mode not in (None, "default"):
         kwargs["mode"] = mode
+    if module is not None:
+        kwargs = with_inductor_options(kwargs, **default_inductor_options(module))
     return kwargs
 
 

@@ -15,6 +15,7 @@ from torchrl.data import Bounded
 from torchrl_options.modules import CompiledPolicy, make_option_agent
 from torchrl_options.objectives import (
     UpdateStep,
+    compile_kwargs,
     default_inductor_options,
     with_inductor_options,
 )
@@ -44,6 +45,14 @@ def test_with_inductor_options_adds_only_what_the_caller_left_unset():
     assert kwargs["options"]["max_autotune"] is True and kwargs["options"]["cpp_wrapper"] is True
     # nothing to add: the caller's dict itself, mode and all
     assert with_inductor_options({"mode": "max-autotune"}) == {"mode": "max-autotune"}
+
+
+def test_compile_kwargs_adds_the_modules_defaults_only_when_given_one():
+    assert compile_kwargs(True) == {}
+    assert compile_kwargs(True, module=nn.Linear(2, 2)) == {"options": {"cpp_wrapper": True}}
+    assert compile_kwargs(False, module=nn.Linear(2, 2)) is None
+    off = {"options": {"cpp_wrapper": False}}
+    assert compile_kwargs(off, module=nn.Linear(2, 2)) == off
 
 
 @pytest.fixture
@@ -77,7 +86,7 @@ def test_update_step_compiles_with_the_cpp_wrapper_and_the_training_pass(compile
     assert "mode" not in compile_calls[-1]
 
 
-def test_compiled_policy_compiles_with_the_cpp_wrapper(compile_calls):
+def test_compiled_policy_compiles_with_the_cpp_wrapper():
     agent = make_option_agent(5, Bounded(-1.0, 1.0, shape=(1,)), 2, num_cells=16)
     policy = CompiledPolicy(agent.policy)
     assert policy._compile_kwargs == {"options": {"cpp_wrapper": True}}

@@ -17,12 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_options._compile import (
-    compile_kwargs,
-    default_inductor_options,
-    uniform_tensordict,
-    with_inductor_options,
-)
+from torchrl_options._compile import compile_kwargs, uniform_tensordict
 
 __all__ = ["CompiledPolicy"]
 
@@ -74,13 +69,13 @@ class CompiledPolicy(TensorDictModuleBase):
             raise TypeError(
                 f"policy must be a tensordict.nn.TensorDictModuleBase, got {type(policy).__name__}."
             )
-        kwargs = compile_kwargs(compile, compile_mode)
+        kwargs = compile_kwargs(compile, compile_mode, module=policy)
         if kwargs is None:
             raise ValueError("compile=False: pass the policy itself instead of a CompiledPolicy.")
         self.policy = policy
         self.in_keys = list(policy.in_keys)
         self.out_keys = list(policy.out_keys)
-        self._compile_kwargs = with_inductor_options(kwargs, **default_inductor_options(policy))
+        self._compile_kwargs = kwargs
         self._compiled = None
 
     @property

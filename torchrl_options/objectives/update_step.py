@@ -17,11 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import TargetNetUpdater
 
-from torchrl_options._compile import (
-    compile_kwargs,
-    default_inductor_options,
-    with_inductor_options,
-)
+from torchrl_options._compile import compile_kwargs, with_inductor_options
 from torchrl_options.objectives._compile_passes import ReluBackwardAsSign
 from torchrl_options.objectives._mer_utils import global_norm
 
@@ -45,13 +41,12 @@ def compile_loss_function(
     gets :func:`with_training_passes` and, on a CPU, a C++ wrapper
     (:func:`~torchrl_options.objectives.default_inductor_options`).
     """
-    kwargs = compile_kwargs(compile, mode)
+    kwargs = compile_kwargs(compile, mode, module=loss_module)
     if kwargs is None:
         return fn
     lazy = getattr(loss_module, "_value_estimator", True) is None
     if lazy and getattr(loss_module, "default_value_estimator", None) is not None:
         loss_module.value_estimator  # noqa: B018 - the property builds the default estimator
-    kwargs = with_inductor_options(kwargs, **default_inductor_options(loss_module))
     return torch.compile(fn, **with_training_passes(kwargs))
 
 
