@@ -187,16 +187,6 @@ def test_bad_config_raises_config_error_naming_the_key(recipe, override, message
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
-@pytest.mark.parametrize("override, message", [BAD_CONFIGS[0], BAD_CONFIGS[3]])
-def test_bad_config_on_the_command_line_is_one_line_error_with_exit_code_2(
-    tmp_path, override, message
-):
-    out = _run([f"run_dir={tmp_path}", override], timeout=120)
-    assert out.returncode == 2, out.stderr
-    lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
-
-
 def test_sigkill_then_resume_completes_with_the_checkpointed_buffer(recipe, tmp_path):
     run_dir = tmp_path / "run"
     args = [

@@ -5,15 +5,12 @@ and on the command line with one ``error:`` line and exit code 2 (issue 15, item
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
 
 from tests.recipes.conftest import _from_recipes
-from tests.recipes.test_continual_soc import EAGER, SCRIPT, _compose
+from tests.recipes.test_continual_soc import SCRIPT, _compose
 
 RECIPES_CONFIG = SCRIPT.parent / "config"
 
@@ -213,38 +210,3 @@ def test_hydra_composition_errors_read_as_one_line(config, override, message):
         _compose([override])
     text = schema.composition_error_message(info.value)
     assert message in text and "\n" not in text, text
-
-
-def _run(tmp_path, override: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    env.pop("HYDRA_FULL_ERROR", None)
-    args = [f"hydra.run.dir={tmp_path}", f"run_dir={tmp_path}", override]
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *EAGER, *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-        timeout=120,
-    )
-
-
-@pytest.mark.parametrize(
-    "override, message",
-    [
-        ("seed=abc", "seed must be an integer"),
-        ("env.tasks=[cartpole-balance,walker-walk]", "env.tasks must all be tasks of one"),
-        ("+env.frames_per_tasks=99", "unknown key env.frames_per_tasks"),
-        ("env.frames_per_tasks=99", "unknown key env.frames_per_tasks"),  # hydra's own error
-        ("eval.reference_paths=[absent.json]", "eval.reference_paths[0]='absent.json'"),
-        ("sequence=nope", "Could not find 'sequence/nope'"),
-    ],
-)
-def test_bad_config_on_the_command_line_is_one_error_line_exit_2_before_any_frame(
-    tmp_path, override, message
-):
-    out = _run(tmp_path, override)
-    lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert out.returncode == 2, out.stderr
-    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
-    assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "results.json").exists()

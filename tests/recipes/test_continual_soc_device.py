@@ -4,14 +4,10 @@ therefore every collected and sampled batch sit on ``cfg.device``."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import pytest
 import torch
 
-from tests.recipes.test_continual_soc import EAGER, SCRIPT, _compose
+from tests.recipes.test_continual_soc import _compose
 
 TINY = [
     "env.tasks=[cartpole-balance,cartpole-swingup]",
@@ -104,18 +100,3 @@ def test_unavailable_device_is_a_config_error(schema, device, message):
     with pytest.raises(schema.ConfigError) as info:
         schema.validate_config(_compose([f"device={device}"]))
     assert message in str(info.value) and "\n" not in str(info.value)
-
-
-@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-def test_unavailable_cuda_on_the_command_line_is_one_line_error_with_exit_code_2(tmp_path):
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    out = subprocess.run(
-        [sys.executable, str(SCRIPT), *EAGER, f"run_dir={tmp_path}", "device=cuda"],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
-    assert out.returncode == 2, out.stderr
-    lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and "device=cuda but CUDA is not available" in lines[0], out.stderr
