@@ -13,7 +13,8 @@ evaluated on every task seen so far and on the next one. ``algo=`` picks the lea
 
 Usage::
 
-    python recipes/continual_soc.py                                # default: ~10 min on 2 CPU cores
+    python recipes/continual_soc.py                                # default: ~6 min on 2 CPU cores
+    python recipes/continual_soc.py compile.compile=false          # eager (~9 min), no C++ compiler
     python recipes/continual_soc.py algo=sac seed=3
     python recipes/continual_soc.py --config-name benchmark        # the real comparison
     python recipes/continual_soc.py -m algo=sac,soc_moe_mer seed=0,1,2   # hydra multirun sweep
@@ -54,6 +55,7 @@ import torch
 import tqdm
 from continual_soc_schema import (
     ConfigError,
+    compiles,
     composition_error_message,
     is_option_algo,
     memory_capacity,
@@ -422,14 +424,16 @@ def finish(
         {f"final/{k}": v for k, v in metrics.items() if v is not None}, step=step
     )
     table = summary_table(tasks, np.asarray(results["R_raw"]), metrics)
+    mode = "compiled" if compiles(cfg) else "eager"
     print(
-        f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s\n{table}\n"
+        f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s {mode}\n{table}\n"
     )
     results.update(
         {
             "algo": cfg.algo,
             "method": method_label(cfg),
             "sequence": sequence_name(cfg),
+            "compiled": compiles(cfg),  # compile.compile with auto resolved
             "continual": {
                 "replay": replay_kind(cfg),
                 "memory_size": memory,  # transitions replayable at the end of the stream

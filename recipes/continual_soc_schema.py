@@ -59,6 +59,7 @@ from omegaconf.errors import (
 
 from torchrl_options.envs import parse_mode
 from torchrl_options.evaluation import load_reference_curves
+from torchrl_options.objectives import compile_unavailable_reason
 
 logger = logging.getLogger(__name__)
 
@@ -125,6 +126,19 @@ class OneOf:
 
     def describe(self, kind: type) -> str:
         return "one of " + ", ".join("null" if v is None else str(v) for v in self.values)
+
+
+@dataclass(frozen=True)
+class BoolOr:
+    """``true``, ``false`` or one of ``words``; like a bool key, no ``1`` or ``"yes"``."""
+
+    words: tuple[str, ...]
+
+    def accepts(self, value: Any) -> bool:
+        return isinstance(value, bool) or (isinstance(value, str) and value in self.words)
+
+    def describe(self, kind: type) -> str:
+        return "true, false or " + " or ".join(self.words)
 
 
 POSITIVE = Interval(low=0, low_open=True)
@@ -216,13 +230,9 @@ class ContinualConfig:
 
 @dataclass
 class CompileConfig:
-    compile: bool = key(
-        message="compile.compile and compile.cudagraphs must be true or false, got {key}={value!r}"
-    )
+    compile: Any = key(BoolOr(("auto",)))  # resolved by compiles()
     compile_mode: str | None = key(OneOf(COMPILE_MODES))
-    cudagraphs: bool = key(
-        message="compile.compile and compile.cudagraphs must be true or false, got {key}={value!r}"
-    )
+    cudagraphs: bool = key()
 
 
 @dataclass
@@ -454,6 +464,16 @@ def replay_kind(cfg: DictConfig) -> str:
     return default_replay_kind(cfg.algo) if kind == "auto" else kind
 
 
+def compiles(cfg: DictConfig) -> bool:
+    """``compile.compile`` with ``auto`` resolved: compiled where inductor can build kernels for
+    ``cfg.device`` on this machine (CUDA; a CPU with a C++ compiler and ``Python.h``:
+    :func:`~torchrl_options.objectives.compile_unavailable_reason`), else eager."""
+    value = cfg.compile.compile
+    if value == "auto":
+        return compile_unavailable_reason(str(cfg.device)) is None
+    return bool(value)
+
+
 def memory_capacity(cfg: DictConfig) -> int:
     """Transitions the replay memory can hold: the stream for ``perfect_memory``, else the cap."""
     kind = replay_kind(cfg)
@@ -554,19 +574,20 @@ def _check_compile(cfg: DictConfig) -> None:
             f"compile.cudagraphs=true needs device=cuda and a plain algo (sac, soc, soc_moe), "
             f"got device={cfg.device} algo={cfg.algo}"
         )
-    if cfg.compile.compile and device.type == "cpu":
-        # inductor builds its CPU kernels with a C++ compiler: without one the first update
-        # would fail minutes into the run, after the random frames
-        from torch._inductor import cpp_builder, exc
-
-        try:
-            cpp_builder.get_cpp_compiler()
-        except exc.InvalidCxxCompiler:
-            raise ConfigError(
-                "compile.compile=true on device=cpu needs a C++ compiler for torch.compile "
-                "(inductor runs $CXX, else g++; clang++ on macOS) and found none: install one "
-                "(e.g. apt install g++) or pass compile.compile=false"
-            ) from None
+    value = cfg.compile.compile
+    reason = compile_unavailable_reason(device) if value is not False else None
+    if value is True and reason is not None:
+        # else the first update would fail minutes into the run, after the random frames
+        raise ConfigError(
+            f"compile.compile=true on device={cfg.device} cannot compile here: {reason}; "
+            "install it or pass compile.compile=false"
+        )
+    if value == "auto" and reason is not None:
+        logger.warning(
+            "compile.compile=auto: running eager (%s); install it for a faster run, or pass "
+            "compile.compile=false",
+            reason,
+        )
 
 
 def _check_tasks(cfg: DictConfig) -> list[str]:

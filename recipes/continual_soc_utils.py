@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from continual_soc_schema import (
     ConfigError,
+    compiles,
     default_replay_kind,
     is_option_algo,
     memory_capacity,
@@ -406,7 +407,7 @@ def buffer_fingerprint(buffer) -> str:
 def policy_compile_kwargs(cfg: DictConfig, policy: nn.Module) -> dict | None:
     """``torch.compile`` kwargs for the collection and evaluation policy (``None``: eager);
     on a CPU with inductor's C++ wrapper, as :class:`CompiledPolicy` compiles it."""
-    return compile_kwargs(bool(cfg.compile.compile), cfg.compile.compile_mode, module=policy)
+    return compile_kwargs(compiles(cfg), cfg.compile.compile_mode, module=policy)
 
 
 def rollout_policy(cfg: DictConfig, policy: TensorDictModuleBase) -> TensorDictModuleBase:
@@ -547,7 +548,7 @@ class PlainUpdater:
             self.optimizer,
             target_updater,
             max_grad_norm=float(cfg.optim.max_grad_norm),
-            compile=bool(compile_cfg.compile),
+            compile=compiles(cfg),
             compile_mode=compile_cfg.compile_mode,
             cudagraphs=bool(compile_cfg.cudagraphs),
         )
@@ -596,7 +597,7 @@ class MERUpdater:
             memory_batch_size=self.batch_size,
             max_grad_norm=float(cfg.optim.max_grad_norm),
             generator=torch.Generator().manual_seed(int(cfg.seed)),
-            compile=bool(cfg.compile.compile),
+            compile=compiles(cfg),
             compile_mode=cfg.compile.compile_mode,
             # Adam on the Reptile displacement, built by MER over its own parameters.
             # foreach=True: on a CPU torch's default is the per-tensor Python loop (1.1 ms a

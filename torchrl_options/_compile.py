@@ -1,7 +1,8 @@
 """``torch.compile`` helpers shared by the compiled update steps and the compiled policy.
 
-:func:`compile_kwargs` reads a ``compile`` switch; :func:`with_inductor_options` and
-:func:`default_inductor_options` add the inductor options this package compiles with (the three
+:func:`compile_kwargs` reads a ``compile`` switch; :func:`compile_unavailable_reason` says
+whether inductor can build kernels for a device on this machine; :func:`with_inductor_options` and
+:func:`default_inductor_options` add the inductor options this package compiles with (the four
 public in ``torchrl_options.objectives``). :func:`uniform_tensordict` makes inputs look
 alike to ``torch.compile``: one compiled graph for every batch.
 
@@ -22,7 +23,10 @@ Private module; :func:`uniform_tensordict` serves
 
 from __future__ import annotations
 
+import sys
+import sysconfig
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -31,6 +35,7 @@ from torch import nn
 
 __all__ = [
     "compile_kwargs",
+    "compile_unavailable_reason",
     "default_inductor_options",
     "uniform_tensordict",
     "with_inductor_options",
@@ -94,6 +99,41 @@ def default_inductor_options(module: nn.Module) -> dict[str, Any]:
     if device is not None and device.type == "cpu":
         return {"cpp_wrapper": True}
     return {}
+
+
+def compile_unavailable_reason(device: torch.device | str) -> str | None:
+    """Why inductor (``torch.compile``'s default backend) cannot build kernels for ``device``
+    here, or ``None`` where it can.
+
+    On a CPU inductor builds its kernels as C++ Python extensions: it needs a C++ compiler (it
+    runs ``$CXX``, else ``g++``; ``clang++`` on macOS) and the interpreter's ``Python.h``
+    (Debian / Ubuntu: the ``python3-dev`` package). Without them the first compiled call fails,
+    minutes into a run; this check costs a ``--version`` run of the compiler (~40 ms). CUDA
+    compiles with Triton, which ships with torch's CUDA builds: ``None``. Other devices (MPS,
+    ...): a reason, as inductor's support there is partial.
+
+    Examples:
+        >>> compile_unavailable_reason("cuda") is None
+        True
+        >>> compile_unavailable_reason("mps")
+        "inductor's support for mps devices is partial"
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        return None
+    if device.type != "cpu":
+        return f"inductor's support for {device.type} devices is partial"
+    from torch._inductor import cpp_builder, exc  # imports inductor: only when asked
+
+    try:
+        cpp_builder.get_cpp_compiler()
+    except exc.InvalidCxxCompiler:
+        return "no C++ compiler for inductor's CPU kernels ($CXX, else g++; clang++ on macOS)"
+    include = Path(sysconfig.get_path("include"))
+    # (a macOS framework Python keeps it elsewhere, which inductor finds on its own)
+    if sys.platform != "darwin" and not (include / "Python.h").exists():
+        return f"no Python.h in {include} for inductor's CPU kernels (e.g. apt install python3-dev)"
+    return None
 
 
 def with_inductor_options(kwargs: dict[str, Any], **defaults: Any) -> dict[str, Any]:

@@ -76,8 +76,10 @@ continual:               # what happens at a task change (README "Continual prot
   reset_alpha: false     # entropy coefficient back to loss.alpha_init at each task change
   reset_exploration: false # option algos: the selector's epsilon back to exploration.eps_init
 
-compile:                 # torch.compile of the update step (TorchRL sota recipes' keys)
-  compile: false         # plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss
+compile:                 # torch.compile of the updates and the policy (TorchRL sota recipes' keys)
+  compile: auto          # true | false | auto: compile where inductor can build kernels here (CUDA;
+                         # a CPU with a C++ compiler and Python.h), else eager with a warning.
+                         # Plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss
   compile_mode: null     # torch.compile mode: null (default) | reduce-overhead | max-autotune
   cudagraphs: false      # CUDA graphs over the compiled step (CUDA only; plain algos)
 

@@ -12,10 +12,12 @@ import torch
 from torch import nn
 from torchrl.data import Bounded
 
+from torchrl_options import _compile
 from torchrl_options.modules import CompiledPolicy, make_option_agent
 from torchrl_options.objectives import (
     UpdateStep,
     compile_kwargs,
+    compile_unavailable_reason,
     default_inductor_options,
     with_inductor_options,
 )
@@ -95,3 +97,23 @@ def test_compiled_policy_compiles_with_the_cpp_wrapper():
     assert CompiledPolicy(agent.policy, compile={"backend": "eager"})._compile_kwargs == {
         "backend": "eager"
     }
+
+
+def test_compile_unavailable_reason_names_what_is_missing(monkeypatch, tmp_path):
+    from torch._inductor import config as inductor_config
+
+    assert compile_unavailable_reason("cpu") is None  # g++ and Python.h are on this machine
+    assert compile_unavailable_reason(torch.device("cuda", 0)) is None  # Triton: no check
+    assert compile_unavailable_reason("mps") == "inductor's support for mps devices is partial"
+    with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler",)}):
+        assert compile_unavailable_reason("cpu").startswith("no C++ compiler")
+    get_path = _compile.sysconfig.get_path
+    monkeypatch.setattr(  # an interpreter without its headers (no python3-dev)
+        _compile.sysconfig,
+        "get_path",
+        lambda name, *a, **k: str(tmp_path) if name == "include" else get_path(name, *a, **k),
+    )
+    monkeypatch.setattr(_compile.sys, "platform", "linux")
+    assert compile_unavailable_reason("cpu") == (
+        f"no Python.h in {tmp_path} for inductor's CPU kernels (e.g. apt install python3-dev)"
+    )

@@ -7,15 +7,24 @@ compiled step gives the eager step's results.
 
 from __future__ import annotations
 
-import pytest
+import logging
 
+import pytest
+from omegaconf import OmegaConf
+from torch._inductor import config as inductor_config
+
+from tests.recipes.test_continual_soc import RECIPES
 from tests.recipes.test_continual_soc_device import TINY, _compose
+
+NO_COMPILER = {"cpp.cxx": ("no-such-c++-compiler",)}  # inductor's search list: none exists
 
 
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (["compile.compile=maybe"], "compile.compile and compile.cudagraphs must be true or false"),
+        (["compile.compile=maybe"], "compile.compile must be true, false or auto, got 'maybe'"),
+        (["compile.compile=1"], "compile.compile must be true, false or auto, got 1"),
+        (["compile.cudagraphs=yes"], "compile.cudagraphs must be true or false, got 'yes'"),
         (["compile.compile_mode=fastest"], "compile.compile_mode must be one of"),
         (["compile.cudagraphs=true"], "compile.cudagraphs=true needs device=cuda"),
         (
@@ -38,11 +47,12 @@ def _agent(u, schema, cfg):
         env.close()
 
 
+# auto compiles on this machine: it has g++ and Python.h (the refusal test below needs them too)
 @pytest.mark.parametrize("algo", ["sac", "soc_moe_mer"])
-@pytest.mark.parametrize("compiled", [False, True])
-def test_compile_key_reaches_the_updater(utils, schema, algo, compiled):
+@pytest.mark.parametrize("value, compiled", [("false", False), ("true", True), ("auto", True)])
+def test_compile_key_reaches_the_updater(utils, schema, algo, value, compiled):
     u = utils
-    cfg = _compose([f"algo={algo}", f"compile.compile={str(compiled).lower()}", *TINY])
+    cfg = _compose([f"algo={algo}", f"compile.compile={value}", *TINY])
     agent = _agent(u, schema, cfg)
     buffer = u.make_replay_buffer(cfg)
     updater = u.make_updater(cfg, agent.loss, buffer, u.make_target_updater(cfg, agent.loss))
@@ -95,12 +105,28 @@ def test_worker_processes_get_the_policy_itself_compiled_by_torchrl(utils, schem
 
 
 def test_compiling_on_a_cpu_without_a_cpp_compiler_is_refused_up_front(schema):
-    from torch._inductor import config as inductor_config
-
-    # inductor finds no compiler (its search list names one that does not exist): the config
-    # check says so before training, instead of the first update failing after the random frames
-    with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler",)}):
-        with pytest.raises(schema.ConfigError, match="needs a C\\+\\+ compiler.*compile=false"):
+    # the config check says so before training, instead of the first update failing after the
+    # random frames
+    with inductor_config.patch(NO_COMPILER):
+        with pytest.raises(schema.ConfigError, match="no C\\+\\+ compiler.*compile.compile=false"):
             schema.validate_config(_compose([*TINY, "compile.compile=true", "device=cpu"]))
         schema.validate_config(_compose([*TINY, "compile.compile=false"]))  # eager needs none
     schema.validate_config(_compose([*TINY, "compile.compile=true"]))  # g++ is on this machine
+
+
+def test_the_default_is_auto(schema):
+    yaml = OmegaConf.load(RECIPES / "config" / "continual_soc.yaml")
+    assert yaml.compile.compile == "auto"
+
+
+def test_auto_compiles_where_inductor_can_and_runs_eager_with_a_warning_elsewhere(schema, caplog):
+    cfg = schema.validate_config(_compose(["algo=sac", "compile.compile=auto", *TINY]))
+    assert schema.compiles(cfg)  # g++ and Python.h are on this machine
+    with inductor_config.patch(NO_COMPILER):
+        with caplog.at_level(logging.WARNING, logger="continual_soc_schema"):
+            cfg = schema.validate_config(_compose(["algo=sac", "compile.compile=auto", *TINY]))
+        assert not schema.compiles(cfg)
+    (record,) = [r for r in caplog.records if "compile.compile=auto" in r.getMessage()]
+    assert "running eager (no C++ compiler" in record.getMessage()
+    assert schema.compiles(_compose(["compile.compile=true"]))
+    assert not schema.compiles(_compose(["compile.compile=false"]))

@@ -1,6 +1,10 @@
 """Loss modules and updaters: Soft Option-Critic (paper eqs. 14-17) and Meta-Experience Replay."""
 
-from torchrl_options._compile import default_inductor_options, with_inductor_options
+from torchrl_options._compile import (
+    compile_unavailable_reason,
+    default_inductor_options,
+    with_inductor_options,
+)
 from torchrl_options.objectives.mer import MetaExperienceReplay
 from torchrl_options.objectives.soc_loss import SoftOptionCriticLoss
 from torchrl_options.objectives.soft_update import ForeachSoftUpdate
@@ -12,6 +16,7 @@ __all__ = [
     "SoftOptionCriticLoss",
     "UpdateStep",
     "compile_kwargs",
+    "compile_unavailable_reason",
     "default_inductor_options",
     "with_inductor_options",
 ]
