@@ -576,16 +576,17 @@ def _check_compile(cfg: DictConfig) -> None:
         )
     value = cfg.compile.compile
     reason = compile_unavailable_reason(device) if value is not False else None
-    if value is True and reason is not None:
+    if value is True and reason is not None and device.type == "cpu":
         # else the first update would fail minutes into the run, after the random frames
+        # (elsewhere, e.g. on MPS, an explicit true is the user's own try)
         raise ConfigError(
             f"compile.compile=true on device={cfg.device} cannot compile here: {reason}; "
-            "install it or pass compile.compile=false"
+            "or pass compile.compile=false"
         )
     if value == "auto" and reason is not None:
         logger.warning(
-            "compile.compile=auto: running eager (%s); install it for a faster run, or pass "
-            "compile.compile=false",
+            "compile.compile=auto: running eager: %s (compile.compile=false runs eager without "
+            "this warning)",
             reason,
         )
 

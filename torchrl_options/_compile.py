@@ -128,11 +128,17 @@ def compile_unavailable_reason(device: torch.device | str) -> str | None:
     try:
         cpp_builder.get_cpp_compiler()
     except exc.InvalidCxxCompiler:
-        return "no C++ compiler for inductor's CPU kernels ($CXX, else g++; clang++ on macOS)"
+        return (
+            "no C++ compiler for inductor's CPU kernels ($CXX, else g++; clang++ on macOS): "
+            "install one (e.g. apt install g++)"
+        )
     include = Path(sysconfig.get_path("include"))
     # (a macOS framework Python keeps it elsewhere, which inductor finds on its own)
     if sys.platform != "darwin" and not (include / "Python.h").exists():
-        return f"no Python.h in {include} for inductor's CPU kernels (e.g. apt install python3-dev)"
+        return (
+            f"no Python.h in {include} for inductor's CPU kernels: install Python's headers "
+            "(e.g. apt install python3-dev)"
+        )
     return None
 
 

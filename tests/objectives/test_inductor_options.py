@@ -115,5 +115,6 @@ def test_compile_unavailable_reason_names_what_is_missing(monkeypatch, tmp_path)
     )
     monkeypatch.setattr(_compile.sys, "platform", "linux")
     assert compile_unavailable_reason("cpu") == (
-        f"no Python.h in {tmp_path} for inductor's CPU kernels (e.g. apt install python3-dev)"
+        f"no Python.h in {tmp_path} for inductor's CPU kernels: install Python's headers "
+        "(e.g. apt install python3-dev)"
     )

@@ -127,6 +127,6 @@ def test_auto_compiles_where_inductor_can_and_runs_eager_with_a_warning_elsewher
             cfg = schema.validate_config(_compose(["algo=sac", "compile.compile=auto", *TINY]))
         assert not schema.compiles(cfg)
     (record,) = [r for r in caplog.records if "compile.compile=auto" in r.getMessage()]
-    assert "running eager (no C++ compiler" in record.getMessage()
+    assert "running eager: no C++ compiler" in record.getMessage()
     assert schema.compiles(_compose(["compile.compile=true"]))
     assert not schema.compiles(_compose(["compile.compile=false"]))
