@@ -467,6 +467,12 @@ def finish(
 def main(cfg: DictConfig) -> None:
     try:
         cfg = validate_config(cfg)  # typed by continual_soc_schema; reads the reference runs
+        if compiles(cfg):
+            # hydra's basic launcher runs a multirun's jobs one after another in this process,
+            # each compiling new modules on the same code: dynamo would keep every job's graphs
+            # (one more loss graph per job, measured) until its recompile limit (8) left the
+            # later jobs eager. Inductor's FX-graph cache on disk still serves every job.
+            torch._dynamo.reset()
         train(cfg, Path(cfg.run_dir))  # raises ConfigError on a checkpoint of other tasks
     except ConfigError as err:
         # One line and exit code 2, like a command-line usage error.

@@ -130,3 +130,17 @@ def test_auto_compiles_where_inductor_can_and_runs_eager_with_a_warning_elsewher
     assert "running eager: no C++ compiler" in record.getMessage()
     assert schema.compiles(_compose(["compile.compile=true"]))
     assert not schema.compiles(_compose(["compile.compile=false"]))
+
+
+@pytest.mark.parametrize("value, resets", [("true", True), ("auto", True), ("false", False)])
+def test_each_compiled_job_starts_from_a_fresh_dynamo_state(
+    recipe, monkeypatch, tmp_path, value, resets
+):
+    # A multirun's jobs share one process under hydra's basic launcher; without the reset each
+    # job added its loss graph to the previous jobs' (4 jobs: 4 cache entries on TorchRL's
+    # LossModule forward), and past dynamo's recompile limit the next jobs would run eager.
+    calls = []
+    monkeypatch.setattr(recipe.torch._dynamo, "reset", lambda: calls.append("reset"))
+    monkeypatch.setattr(recipe, "train", lambda cfg, run_dir: calls.append("train"))
+    recipe.main(_compose([*TINY, f"compile.compile={value}", f"run_dir={tmp_path}"]))
+    assert calls == (["reset", "train"] if resets else ["train"])
