@@ -67,6 +67,7 @@ from continual_soc_utils import (
     RunLogger,
     buffer_fingerprint,
     check_resumable,
+    checkpoint_config,
     clean_expert_usage,
     collector_checkpoint,
     evaluate,
@@ -333,7 +334,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     "eval_env": env_runtime_state(eval_env),
                     **collector_checkpoint(collector),
                     "diagnostics": diagnostics.state_dict(),
-                    "config": OmegaConf.to_container(cfg, resolve=True),
+                    "config": checkpoint_config(cfg),  # compile.compile=auto resolved
                 },
             )
             while state["next_ckpt"] <= frames:

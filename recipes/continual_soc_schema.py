@@ -466,8 +466,8 @@ def replay_kind(cfg: DictConfig) -> str:
 
 def compiles(cfg: DictConfig) -> bool:
     """``compile.compile`` with ``auto`` resolved: compiled where inductor can build kernels for
-    ``cfg.device`` on this machine (CUDA; a CPU with a C++ compiler and ``Python.h``:
-    :func:`~torchrl_options.objectives.compile_unavailable_reason`), else eager."""
+    ``cfg.device`` on this machine (a CPU with a C++ compiler and ``Python.h``; CUDA with
+    Triton: :func:`~torchrl_options.objectives.compile_unavailable_reason`), else eager."""
     value = cfg.compile.compile
     if value == "auto":
         return compile_unavailable_reason(str(cfg.device)) is None

@@ -822,8 +822,17 @@ class RunLogger:
 RESUMABLE_KEYS = ("run_dir", "resume", "logger", "eval.video")
 
 
+def checkpoint_config(cfg: DictConfig) -> dict[str, Any]:
+    """``cfg`` as a checkpoint keeps it: resolved, ``compile.compile=auto`` as the mode it
+    chose (a compiled and an eager run of one seed differ, so a resume must not switch)."""
+    config = OmegaConf.to_container(cfg, resolve=True)
+    config["compile"]["compile"] = compiles(cfg)
+    return config
+
+
 def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
-    """``"key: saved -> now"`` for every result-changing key that differs from ``saved``."""
+    """``"key: saved -> now"`` for every result-changing key that differs from ``saved``
+    (``compile.compile`` compared as the mode it resolves to: :func:`checkpoint_config`)."""
 
     def flat(tree, prefix=""):
         if isinstance(tree, dict):
@@ -833,7 +842,7 @@ def config_differences(saved: dict, cfg: DictConfig) -> list[str]:
             yield prefix[:-1], tree
 
     before = dict(flat(saved))
-    now = dict(flat(OmegaConf.to_container(cfg, resolve=True)))
+    now = dict(flat(checkpoint_config(cfg)))
     out = []
     for key in sorted(set(before) | set(now)):
         if any(key == k or key.startswith(k + ".") for k in RESUMABLE_KEYS):

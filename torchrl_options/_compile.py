@@ -23,6 +23,8 @@ Private module; :func:`uniform_tensordict` serves
 
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 import sysconfig
 from collections.abc import Sequence
@@ -105,22 +107,25 @@ def compile_unavailable_reason(device: torch.device | str) -> str | None:
     """Why inductor (``torch.compile``'s default backend) cannot build kernels for ``device``
     here, or ``None`` where it can.
 
-    On a CPU inductor builds its kernels as C++ Python extensions: it needs a C++ compiler (it
-    runs ``$CXX``, else ``g++``; ``clang++`` on macOS) and the interpreter's ``Python.h``
-    (Debian / Ubuntu: the ``python3-dev`` package). Without them the first compiled call fails,
-    minutes into a run; this check costs a ``--version`` run of the compiler (~40 ms). CUDA
-    compiles with Triton, which ships with torch's CUDA builds: ``None``. Other devices (MPS,
-    ...): a reason, as inductor's support there is partial.
+    Inductor's kernels are built on the machine, on first use: without the toolchain the first
+    compiled call fails, minutes into a run. On a CPU they are C++ Python extensions: a C++
+    compiler (inductor runs ``$CXX``, else ``g++``; ``clang++`` on macOS) and the interpreter's
+    ``Python.h`` (Debian / Ubuntu: ``python3-dev``). On CUDA they are Triton kernels: the
+    ``triton`` package, a GPU of compute capability 7.0 or newer, and a C compiler (``$CC``,
+    else ``gcc`` or ``clang``) plus ``Python.h`` for Triton's launcher. Other devices (MPS, ...):
+    a reason, as inductor's support there is partial. The check runs the C++ compiler's
+    ``--version`` (~40 ms).
 
     Examples:
-        >>> compile_unavailable_reason("cuda") is None
+        >>> reason = compile_unavailable_reason("cpu")  # None with g++ and Python.h installed
+        >>> reason is None or reason.startswith("no ")
         True
         >>> compile_unavailable_reason("mps")
         "inductor's support for mps devices is partial"
     """
     device = torch.device(device)
     if device.type == "cuda":
-        return None
+        return _triton_unavailable_reason(device) or _python_headers_missing()
     if device.type != "cpu":
         return f"inductor's support for {device.type} devices is partial"
     from torch._inductor import cpp_builder, exc  # imports inductor: only when asked
@@ -132,11 +137,32 @@ def compile_unavailable_reason(device: torch.device | str) -> str | None:
             "no C++ compiler for inductor's CPU kernels ($CXX, else g++; clang++ on macOS): "
             "install one (e.g. apt install g++)"
         )
+    return _python_headers_missing()
+
+
+def _triton_unavailable_reason(device: torch.device) -> str | None:
+    if not torch.cuda.is_available():
+        return "no CUDA device is available"
+    from torch.utils._triton import has_triton_package
+
+    if not has_triton_package():
+        return "no Triton for inductor's CUDA kernels: install it (pip install triton)"
+    major, minor = torch.cuda.get_device_capability(device)
+    if major < 7:
+        return f"Triton needs a GPU of compute capability 7.0 or newer, this one is {major}.{minor}"
+    # what Triton's launcher build looks for (triton/runtime/build.py)
+    compilers = [os.environ.get("CC"), "gcc", "clang"]
+    if not any(shutil.which(cc) for cc in compilers if cc):
+        return "no C compiler for Triton's launcher ($CC, else gcc or clang): install one"
+    return None
+
+
+def _python_headers_missing() -> str | None:
     include = Path(sysconfig.get_path("include"))
     # (a macOS framework Python keeps it elsewhere, which inductor finds on its own)
     if sys.platform != "darwin" and not (include / "Python.h").exists():
         return (
-            f"no Python.h in {include} for inductor's CPU kernels: install Python's headers "
+            f"no Python.h in {include} to build the compiled kernels: install Python's headers "
             "(e.g. apt install python3-dev)"
         )
     return None

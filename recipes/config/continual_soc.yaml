@@ -77,8 +77,8 @@ continual:               # what happens at a task change (README "Continual prot
   reset_exploration: false # option algos: the selector's epsilon back to exploration.eps_init
 
 compile:                 # torch.compile of the updates and the policy (TorchRL sota recipes' keys)
-  compile: auto          # true | false | auto: compile where inductor can build kernels here (CUDA;
-                         # a CPU with a C++ compiler and Python.h), else eager with a warning.
+  compile: auto          # true | false | auto: compile where inductor can build kernels here (a CPU
+                         # with a C++ compiler and Python.h; CUDA with Triton), else eager, warned.
                          # Plain algos: the whole step (loss, backward, Adam, polyak); MER: the loss
   compile_mode: null     # torch.compile mode: null (default) | reduce-overhead | max-autotune
   cudagraphs: false      # CUDA graphs over the compiled step (CUDA only; plain algos)

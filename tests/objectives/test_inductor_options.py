@@ -103,7 +103,6 @@ def test_compile_unavailable_reason_names_what_is_missing(monkeypatch, tmp_path)
     from torch._inductor import config as inductor_config
 
     assert compile_unavailable_reason("cpu") is None  # g++ and Python.h are on this machine
-    assert compile_unavailable_reason(torch.device("cuda", 0)) is None  # Triton: no check
     assert compile_unavailable_reason("mps") == "inductor's support for mps devices is partial"
     with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler",)}):
         assert compile_unavailable_reason("cpu").startswith("no C++ compiler")
@@ -115,6 +114,24 @@ def test_compile_unavailable_reason_names_what_is_missing(monkeypatch, tmp_path)
     )
     monkeypatch.setattr(_compile.sys, "platform", "linux")
     assert compile_unavailable_reason("cpu") == (
-        f"no Python.h in {tmp_path} for inductor's CPU kernels: install Python's headers "
+        f"no Python.h in {tmp_path} to build the compiled kernels: install Python's headers "
         "(e.g. apt install python3-dev)"
     )
+
+
+def test_compile_unavailable_reason_on_cuda_checks_what_triton_needs(monkeypatch):
+    # This machine has no GPU: the CUDA queries are replaced, each by the case it stands for.
+    import torch.utils._triton as triton_utils
+
+    assert compile_unavailable_reason("cuda") == "no CUDA device is available"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(triton_utils, "has_triton_package", lambda: False)
+    assert compile_unavailable_reason("cuda").startswith("no Triton")
+    monkeypatch.setattr(triton_utils, "has_triton_package", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (6, 1))
+    assert "compute capability 7.0 or newer, this one is 6.1" in compile_unavailable_reason("cuda")
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    assert compile_unavailable_reason("cuda:0") is None  # gcc and Python.h are on this machine
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setattr(_compile.shutil, "which", lambda name: None)
+    assert compile_unavailable_reason("cuda").startswith("no C compiler for Triton's launcher")

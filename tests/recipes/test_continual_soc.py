@@ -74,7 +74,7 @@ def _check_run_dir(run_dir: Path, num_tasks: int, results: dict) -> list[dict]:
     assert on_disk["R"] == results["R"] and on_disk["seed"] == 0
     assert on_disk["versions"]["mujoco"] == mujoco.__version__  # what the physics ran on
     assert on_disk["versions"]["torch"] == torch.__version__
-    assert on_disk["compiled"] is False  # how it ran (EAGER here; the yaml's auto resolved)
+    assert on_disk["compiled"] is False  # how it ran: these tests pass compile.compile=false
     for png in ("performance_matrix.png", "learning_curves.png"):
         assert (run_dir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (wandb_run,) = find_offline_runs(run_dir / "wandb")

@@ -3,8 +3,9 @@ before any frame (issue 15, item 3): hydra's composition errors, the schema's ch
 device check alike.
 
 The cases run forked from one interpreter (``tests/recipes/recipe_cli.py``: one import of torch
-and TorchRL instead of one per case); one case also runs as a plain subprocess, and the two
-must agree.
+and TorchRL instead of one per case); two cases also run as plain subprocesses, and the two must
+agree. The cases run with the yaml's own ``compile.compile`` (``auto``): a refusal comes before
+any compilation.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pytest
 import torch
 
 from tests.recipes.recipe_cli import run_cli_cases
-from tests.recipes.test_continual_soc import EAGER, SCRIPT
+from tests.recipes.test_continual_soc import SCRIPT
 
 BAD_CONFIGS = [
     ("algo=ppo", "unknown algo 'ppo'"),
@@ -38,7 +39,7 @@ ENV.pop("HYDRA_FULL_ERROR", None)
 
 
 def _argv(run_dir, override: str) -> list[str]:
-    return [*EAGER, f"hydra.run.dir={run_dir}", f"run_dir={run_dir}", override]
+    return [f"hydra.run.dir={run_dir}", f"run_dir={run_dir}", override]
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +72,10 @@ def test_bad_config_on_the_command_line_is_one_error_line_exit_2_before_any_fram
     assert not (run_dir / "checkpoint.pt").exists() and not (run_dir / "results.json").exists()
 
 
-def test_the_forked_cases_agree_with_a_plain_subprocess(refusals, tmp_path):
-    # hydra's composition error: the path through cli()'s HYDRA_FULL_ERROR handling
-    override = "sequence=nope"
+# hydra's composition error (through cli()'s HYDRA_FULL_ERROR handling) and a schema refusal
+# (through main()'s ConfigError handler, after hydra set up its logging and run dir)
+@pytest.mark.parametrize("override", ["sequence=nope", "model.k=99"])
+def test_the_forked_cases_agree_with_a_plain_subprocess(refusals, tmp_path, override):
     plain = subprocess.run(
         [sys.executable, str(SCRIPT), *_argv(tmp_path, override)],
         capture_output=True,
@@ -82,22 +84,24 @@ def test_the_forked_cases_agree_with_a_plain_subprocess(refusals, tmp_path):
         cwd=tmp_path,
         timeout=120,
     )
-    forked, _ = refusals[override]
-    assert (forked.returncode, forked.stderr) == (plain.returncode, plain.stderr)
-    assert plain.returncode == 2
+    forked, run_dir = refusals[override]
+    assert forked.returncode == plain.returncode == 2
+    assert forked.stderr == plain.stderr.replace(str(tmp_path), str(run_dir))
 
 
-def test_the_harness_reports_a_case_that_runs_and_one_that_crashes(tmp_path):
-    # a test of the harness itself: exit codes and output other than exit 2 come back as well
+def test_the_harness_reports_cases_that_run_crash_and_hang(tmp_path):
+    # a test of the harness itself: exit codes and output other than exit 2 come back as well,
+    # and a case past its time limit is killed
     script = tmp_path / "job.py"
     script.write_text(
-        "import sys\n"
+        "import sys, time\n"
         "if __name__ == '__main__':\n"
         "    if sys.argv[1] == 'ok':\n        print('trained')\n"
+        "    elif sys.argv[1] == 'hang':\n        time.sleep(60)\n"
         "    else:\n        raise ValueError('boom')\n"
     )
-    ok, crash = run_cli_cases(
-        script, [{"argv": ["ok"]}, {"argv": ["crash"]}], tmp_path / "harness", ENV
-    )
+    cases = [{"argv": ["ok"]}, {"argv": ["crash"]}, {"argv": ["hang"]}]
+    ok, crash, hang = run_cli_cases(script, cases, tmp_path / "harness", ENV, timeout=2)
     assert (ok.returncode, ok.stdout, ok.stderr) == (0, "trained\n", "")
     assert crash.returncode == 1 and "ValueError: boom" in crash.stderr
+    assert hang.returncode == -9 and hang.stderr == "[killed after 2 s]\n"

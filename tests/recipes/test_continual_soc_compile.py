@@ -64,12 +64,12 @@ def test_compile_key_reaches_the_updater(utils, schema, algo, value, compiled):
         assert hasattr(call, "_torchdynamo_orig_callable") == compiled
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_compile_key_compiles_the_collection_policy(utils, schema, compiled):
+@pytest.mark.parametrize("value, compiled", [("false", False), ("true", True), ("auto", True)])
+def test_compile_key_compiles_the_collection_policy(utils, schema, value, compiled):
     from torchrl_options.modules import CompiledPolicy
 
     u = utils
-    cfg = _compose(["algo=soc_moe", f"compile.compile={str(compiled).lower()}", *TINY])
+    cfg = _compose(["algo=soc_moe", f"compile.compile={value}", *TINY])
     agent = _agent(u, schema, cfg)
     policy = u.rollout_policy(cfg, agent.policy)
     # compiled: one CompiledPolicy for collection and evaluation (dynamo compiles at the first
@@ -144,3 +144,12 @@ def test_each_compiled_job_starts_from_a_fresh_dynamo_state(
     monkeypatch.setattr(recipe, "train", lambda cfg, run_dir: calls.append("train"))
     recipe.main(_compose([*TINY, f"compile.compile={value}", f"run_dir={tmp_path}"]))
     assert calls == (["reset", "train"] if resets else ["train"])
+
+
+def test_a_run_where_auto_cannot_compile_trains_eager_and_says_so_in_its_results(recipe, tmp_path):
+    cfg = _compose(
+        ["algo=sac", "compile.compile=auto", "logger.backend=none", f"run_dir={tmp_path}", *TINY]
+    )
+    with inductor_config.patch(NO_COMPILER):
+        results = recipe.train(recipe.validate_config(cfg), tmp_path)
+    assert results["compiled"] is False and results["config"]["compile"]["compile"] == "auto"

@@ -62,6 +62,18 @@ def test_keys_that_cannot_change_a_result_may_change_on_resume(recipe, finished_
     assert recipe.train(cfg, run_dir) == results
 
 
+def test_compile_auto_is_compared_as_the_mode_it_resolves_to(recipe, finished_run):
+    # the checkpoint keeps the mode a run chose: compiled and eager runs of a seed differ
+    from torch._inductor import config as inductor_config
+
+    run_dir, results = finished_run  # run eager (compile.compile=false)
+    cfg = _compose([f"run_dir={run_dir}", "resume=true", *SMALL, "compile.compile=auto"])
+    with inductor_config.patch({"cpp.cxx": ("no-such-c++-compiler",)}):
+        assert recipe.train(cfg, run_dir) == results  # auto resolves to eager: the same mode
+    with pytest.raises(recipe.ConfigError, match=r"in compile\.compile: False -> True"):
+        recipe.train(cfg, run_dir)  # auto compiles on this machine: a switch, refused
+
+
 def test_a_damaged_checkpoint_on_resume_is_one_error_line_naming_it(finished_run):
     run_dir, _ = finished_run
     (run_dir / "results.json").unlink()
