@@ -425,16 +425,16 @@ def finish(
         {f"final/{k}": v for k, v in metrics.items() if v is not None}, step=step
     )
     table = summary_table(tasks, np.asarray(results["R_raw"]), metrics)
-    mode = "compiled" if compiles(cfg) else "eager"
+    compiled = compiles(cfg)
     print(
-        f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s {mode}\n{table}\n"
+        f"\n{cfg.algo}{' (modular)' if cfg.modular else ''} — {len(tasks)} tasks, {step} frames, {wall_time:.0f} s {'compiled' if compiled else 'eager'}\n{table}\n"
     )
     results.update(
         {
             "algo": cfg.algo,
             "method": method_label(cfg),
             "sequence": sequence_name(cfg),
-            "compiled": compiles(cfg),  # compile.compile with auto resolved
+            "compiled": compiled,  # compile.compile with auto resolved
             "continual": {
                 "replay": replay_kind(cfg),
                 "memory_size": memory,  # transitions replayable at the end of the stream

@@ -23,6 +23,7 @@ Private module; :func:`uniform_tensordict` serves
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import sys
@@ -114,7 +115,7 @@ def compile_unavailable_reason(device: torch.device | str) -> str | None:
     ``triton`` package, a GPU of compute capability 7.0 or newer, and a C compiler (``$CC``,
     else ``gcc`` or ``clang``) plus ``Python.h`` for Triton's launcher. Other devices (MPS, ...):
     a reason, as inductor's support there is partial. The check runs the C++ compiler's
-    ``--version`` (~40 ms).
+    ``--version`` (~40 ms) once per compiler search list and ``PATH``.
 
     Examples:
         >>> reason = compile_unavailable_reason("cpu")  # None with g++ and Python.h installed
@@ -128,16 +129,29 @@ def compile_unavailable_reason(device: torch.device | str) -> str | None:
         return _triton_unavailable_reason(device) or _python_headers_missing()
     if device.type != "cpu":
         return f"inductor's support for {device.type} devices is partial"
-    from torch._inductor import cpp_builder, exc  # imports inductor: only when asked
+    from torch._inductor import config as inductor_config  # imports inductor: only when asked
 
-    try:
-        cpp_builder.get_cpp_compiler()
-    except exc.InvalidCxxCompiler:
+    search = inductor_config.cpp.cxx
+    search = tuple(search) if isinstance(search, (list, tuple)) else (search,)
+    if not _cpp_compiler_found(search, os.environ.get("PATH", "")):
         return (
             "no C++ compiler for inductor's CPU kernels ($CXX, else g++; clang++ on macOS): "
             "install one (e.g. apt install g++)"
         )
     return _python_headers_missing()
+
+
+@functools.lru_cache(maxsize=8)
+def _cpp_compiler_found(search: tuple, path: str) -> bool:
+    """Whether inductor finds a C++ compiler, probed once per search list and ``PATH``: the
+    probe runs the compiler (~40 ms), and a run asks at every build and checkpoint."""
+    from torch._inductor import cpp_builder, exc
+
+    try:
+        cpp_builder.get_cpp_compiler()  # searches inductor's config.cpp.cxx, i.e. ``search``
+    except exc.InvalidCxxCompiler:
+        return False
+    return True
 
 
 def _triton_unavailable_reason(device: torch.device) -> str | None:
